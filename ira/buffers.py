@@ -1,0 +1,168 @@
+"""Preallocated replay buffer and the explored-action FIFO.
+
+Both buffers allocate their full capacity up front, so the memory a run needs is known
+(and checked) at start-up instead of growing until the machine runs out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+
+class BufferTooLargeError(MemoryError):
+    """A buffer would not fit in the memory that is available."""
+
+
+def check_fits(nbytes: int, what: str) -> None:
+    """Fails early, with a message, when `nbytes` exceed the memory available now."""
+    import psutil
+
+    available = psutil.virtual_memory().available
+    if nbytes > 0.9 * available:
+        raise BufferTooLargeError(
+            f"{what} needs {nbytes / 2**30:.2f} GiB but only {available / 2**30:.2f} GiB is "
+            "available: lower its size in the config"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """A minibatch of transitions; B is the batch size.
+
+    obs: [B, obs_dim]; action: [B, act_dim]; reward: [B]; discount: [B] (0 at a true
+    termination, 1 otherwise, including time-limit truncations); next_obs: [B, obs_dim].
+    """
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    discount: torch.Tensor
+    next_obs: torch.Tensor
+
+
+class ReplayBuffer:
+    """Ring buffer of transitions (s, a, r, discount, s'), preallocated as float32 tensors."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, seed: int):
+        if capacity <= 0:
+            raise ValueError(f"replay capacity must be positive, got {capacity}")
+        self.capacity = int(capacity)
+        self.nbytes = 4 * self.capacity * (2 * obs_dim + act_dim + 2)
+        check_fits(self.nbytes, f"the replay buffer ({self.capacity} transitions)")
+        self.obs = torch.empty(self.capacity, obs_dim)
+        self.next_obs = torch.empty(self.capacity, obs_dim)
+        self.action = torch.empty(self.capacity, act_dim)
+        self.reward = torch.empty(self.capacity)
+        self.discount = torch.empty(self.capacity)
+        self.ptr = 0
+        self.size = 0
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, discount: float,
+            next_obs: np.ndarray) -> None:
+        i = self.ptr
+        self.obs[i] = torch.from_numpy(obs)
+        self.action[i] = torch.from_numpy(action)
+        self.reward[i] = reward
+        self.discount[i] = discount
+        self.next_obs[i] = torch.from_numpy(next_obs)
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int, device: torch.device | str = "cpu") -> Batch:
+        """Uniform sample with replacement from the filled part of the buffer."""
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        idx = torch.randint(0, self.size, (batch_size,), generator=self.generator)
+        batch = Batch(
+            obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
+            discount=self.discount[idx], next_obs=self.next_obs[idx],
+        )
+        if torch.device(device).type != "cpu":
+            batch = Batch(*(t.to(device, non_blocking=True)
+                            for t in dataclasses.astuple(batch)))
+        return batch
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {
+            "obs": self.obs[:n].clone(), "next_obs": self.next_obs[:n].clone(),
+            "action": self.action[:n].clone(), "reward": self.reward[:n].clone(),
+            "discount": self.discount[:n].clone(),
+            "ptr": self.ptr, "size": self.size, "capacity": self.capacity,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["capacity"] != self.capacity:
+            raise ValueError(
+                f"checkpointed replay capacity {state['capacity']} != configured {self.capacity}")
+        n = state["size"]
+        for name in ("obs", "next_obs", "action", "reward", "discount"):
+            getattr(self, name)[:n] = state[name]
+        self.ptr, self.size = state["ptr"], n
+        self.generator.set_state(state["generator"])
+
+
+class ActionBuffer:
+    """FIFO of the last `capacity` actions taken in the environment (IRA's buffer A).
+
+    `data[:size]` holds the actions in slot order, not time order: slot `i` was last written
+    by insertion number `count - 1 - ((ptr - 1 - i) mod capacity)`. `count` is the total
+    number of insertions ever made, which lets a retrieval index catch up incrementally
+    (the slots written since it last looked are those of insertions `seen..count-1`).
+    """
+
+    def __init__(self, capacity: int, act_dim: int):
+        if capacity <= 0:
+            raise ValueError(f"action buffer size must be positive, got {capacity}")
+        self.capacity = int(capacity)
+        self.act_dim = int(act_dim)
+        check_fits(4 * self.capacity * self.act_dim,
+                   f"the explored-action buffer ({self.capacity} actions)")
+        self.data = torch.zeros(self.capacity, self.act_dim)
+        self.ptr = 0
+        self.size = 0
+        self.count = 0
+
+    def add(self, actions: torch.Tensor | np.ndarray) -> None:
+        """Appends actions [m, act_dim] (or one action [act_dim]), evicting the oldest."""
+        actions = torch.as_tensor(actions, dtype=torch.float32).reshape(-1, self.act_dim)
+        m = actions.shape[0]
+        if m > self.capacity:  # only the newest `capacity` survive
+            self.count += m - self.capacity
+            self.ptr = (self.ptr + m - self.capacity) % self.capacity
+            actions, m = actions[-self.capacity:], self.capacity
+        first = min(m, self.capacity - self.ptr)
+        self.data[self.ptr:self.ptr + first] = actions[:first]
+        if first < m:
+            self.data[:m - first] = actions[first:]
+        self.ptr = (self.ptr + m) % self.capacity
+        self.size = min(self.size + m, self.capacity)
+        self.count += m
+
+    def slots_since(self, seen: int) -> torch.Tensor:
+        """Slot indices written by insertions `seen..count-1` (only the surviving ones)."""
+        new = min(self.count - seen, self.capacity)
+        start = (self.ptr - new) % self.capacity
+        return (torch.arange(new) + start) % self.capacity
+
+    @property
+    def actions(self) -> torch.Tensor:
+        """The filled part, [size, act_dim] (a view, slot order)."""
+        return self.data[:self.size]
+
+    def state_dict(self) -> dict:
+        return {"data": self.data[:self.size].clone(), "ptr": self.ptr, "size": self.size,
+                "count": self.count, "capacity": self.capacity}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["capacity"] != self.capacity:
+            raise ValueError(
+                f"checkpointed action-buffer size {state['capacity']} != configured "
+                f"{self.capacity}")
+        self.data[:state["size"]] = state["data"]
+        self.ptr, self.size, self.count = state["ptr"], state["size"], state["count"]
