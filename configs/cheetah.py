@@ -1,0 +1,11 @@
+"""dm_control cheetah-run, standing in for the paper's HalfCheetah.
+
+Usage: --config=configs/cheetah.py (IRA) or --config=configs/cheetah.py:td3 (any algorithm).
+"""
+
+from configs import base
+
+
+def get_config(algorithm: str | None = None):
+    c = base.get_config("cheetah", "run", algorithm=algorithm or "ira")
+    return c

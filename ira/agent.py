@@ -1,0 +1,248 @@
+"""The learner: TD3 / DDPG, with IRA's terms (and NNTD3's, PEER's) switched by the config.
+
+One `update(batch)` is, for IRA (paper Algorithm 1):
+  1. pi(s) with the current actor (kept with its graph for the actor step below);
+  2. retrieve the k nearest explored actions to pi(s) (Eq. 5-6), rank them by
+     min_i Q'_i(s, a) in one batched target-critic pass (Eq. 7): a_opt, a_sub;
+  3. critic step on the TD error (Eq. 10) + RDE (Eq. 9) (or InfoNCE, or PEER);
+  4. every d-th update (d = 1 for IRA: IPU), actor step on -Q1(s, pi(s)) + GAG (Eq. 12),
+     then Polyak-average the targets.
+TD3 is the same path with steps 2 and the extra terms off; DDPG uses one critic, no
+target smoothing and d = 1. Nothing here calls `.item()`: metrics come back as detached
+0-d tensors and only when asked for, so the hot path never waits on the device.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ira import configlib, losses
+from ira.buffers import ActionBuffer, Batch
+from ira.networks import Actor, EnsembleCritic, flat_grad, flatten_parameters_
+from ira.optim import FlatAdam
+
+
+class Agent:
+    def __init__(self, config, obs_dim: int, act_dim: int, seed: int,
+                 device: torch.device | str = "cpu",
+                 action_buffer: ActionBuffer | None = None, index=None):
+        self.device = torch.device(device)
+        self.spec = configlib.spec_of(config)
+        agent = config.agent
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.batch_size = agent.batch_size
+        self.gamma = agent.discount
+        self.tau = agent.tau
+        self.policy_delay = agent.policy_delay
+        self.target_noise = agent.target_noise
+        self.target_noise_clip = agent.target_noise_clip
+        self.exploration_noise = agent.exploration_noise
+
+        init = torch.Generator().manual_seed(seed)
+        hidden = tuple(agent.hidden)
+        num_critics = agent.num_critics
+        self.actor = Actor(obs_dim, act_dim, hidden, init).to(self.device)
+        self.critic = EnsembleCritic(obs_dim, act_dim, num_critics, hidden, init).to(self.device)
+        self.actor_target = Actor(obs_dim, act_dim, hidden).to(self.device)
+        self.critic_target = EnsembleCritic(obs_dim, act_dim, num_critics, hidden).to(self.device)
+        self.actor_flat = flatten_parameters_(self.actor)
+        self.critic_flat = flatten_parameters_(self.critic)
+        self.actor_target_flat = flatten_parameters_(self.actor_target)
+        self.critic_target_flat = flatten_parameters_(self.critic_target)
+        self.actor_target_flat.copy_(self.actor_flat)
+        self.critic_target_flat.copy_(self.critic_flat)
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_params = list(self.actor.parameters())
+        self.critic_params = list(self.critic.parameters())
+        self.actor_opt = FlatAdam(self.actor_flat, agent.actor_lr)
+        self.critic_opt = FlatAdam(self.critic_flat, agent.critic_lr)
+        self.generator = torch.Generator(self.device).manual_seed(seed + 1)
+        self.num_updates = 0
+
+        ira = config.ira
+        self.uses_retrieval = self.spec.retrieval
+        self.anchor = self.spec.anchor
+        self.k = ira.k if self.anchor == "best_of_k" else 1
+        self.representation = ira.representation if self.anchor == "best_of_k" else "none"
+        self.alpha = ira.alpha
+        self.temperature = ira.infonce_temperature
+        self.rde_action = ira.rde_action
+        self.gag_reduction = ira.gag_reduction
+        self.warmup_updates = ira.warmup_updates
+        self.buffer_fill = ira.buffer_fill
+        self.mu_args = dict(start=ira.mu_start, end=ira.mu_end, horizon=ira.mu_decay_steps,
+                            shape=ira.mu_schedule, stages=ira.mu_stages,
+                            interval=ira.mu_interval, rate=ira.mu_rate)
+        self.peer_beta = config.peer.beta if self.spec.peer else 0.0
+        self.action_buffer = action_buffer
+        self.index = index
+        if self.uses_retrieval and (action_buffer is None or index is None):
+            raise ValueError(f"{config.algorithm} needs an action buffer and a retrieval index")
+
+    # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """pi(obs) for obs [obs_dim]; with `rng`, plus N(0, sigma) exploration, clipped."""
+        o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+        action = self.actor(o)[0].cpu().numpy().astype(np.float32)
+        if rng is not None:
+            noise = rng.normal(0.0, self.exploration_noise, size=action.shape)
+            action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+        return action
+
+    @torch.no_grad()
+    def q_values(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Online critics' Q for obs [N, O], action [N, A]: [E, N]."""
+        return self.critic(obs.to(self.device), action.to(self.device))
+
+    def mu(self, step: int | None = None) -> float:
+        return losses.mu_schedule(self.num_updates if step is None else step, **self.mu_args)
+
+    # ------------------------------------------------------------------ learning
+    @torch.no_grad()
+    def retrieve(self, obs: torch.Tensor, pi: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Neighbours of pi(s) in the explored-action buffer, ranked by the target critics.
+
+        obs [B, O], pi [B, A] -> dict with neighbours [B, K, A], distances [B, K],
+        target_q [B, K] (min over critics; only when K > 1), opt / sub [B] (indices into K),
+        a_opt [B, A], a_sub [B, A], phi_neighbours [E, B, K, H] (target features).
+        """
+        res = self.index.search(pi, self.k)
+        slots = res.slots if self.action_buffer.data.device == res.slots.device \
+            else res.slots.to(self.action_buffer.data.device)
+        neighbours = self.action_buffer.data[slots].to(self.device)  # [B, K, A]
+        out = {"neighbours": neighbours, "distances": res.distances}
+        if self.k == 1:  # NNTD3: the single nearest action is the anchor, no ranking
+            out["a_opt"] = neighbours[:, 0]
+            return out
+        b, k, a = neighbours.shape
+        obs_k = obs.unsqueeze(1).expand(b, k, obs.shape[1]).reshape(b * k, -1)
+        q, phi = self.critic_target.features(obs_k, neighbours.reshape(b * k, a))
+        target_q = q.min(dim=0).values.view(b, k)  # Eq. 7
+        opt, sub = losses.rank_neighbours(target_q)
+        rows = torch.arange(b, device=self.device)
+        phi = phi.view(phi.shape[0], b, k, -1)
+        out.update(target_q=target_q, opt=opt, sub=sub, a_opt=neighbours[rows, opt],
+                   a_sub=neighbours[rows, sub], phi_neighbours=phi,
+                   phi_sub=phi[:, rows, sub])
+        return out
+
+    def update(self, batch: Batch, want_metrics: bool = False) -> dict[str, torch.Tensor] | None:
+        """One gradient update on `batch`; returns detached scalar metrics if asked."""
+        obs, action = batch.obs, batch.action
+        update_actor = (self.num_updates + 1) % self.policy_delay == 0
+        guided = (self.uses_retrieval and self.num_updates >= self.warmup_updates
+                  and self.action_buffer.size > self.k)
+        need_pi = update_actor or guided
+        pi = self.actor(obs) if need_pi else None  # reused by the actor step below
+
+        if self.uses_retrieval and self.buffer_fill == "minibatch":
+            self.action_buffer.add(action)  # the authors' code fills A with batch actions
+        retrieved = self.retrieve(obs, pi.detach()) if guided else None
+
+        # ---- critic step: TD error (Eq. 10) plus the representation term.
+        with torch.no_grad():
+            noise = torch.randn(action.shape, generator=self.generator, device=self.device)
+            next_action = losses.smoothed_target_action(
+                self.actor_target(batch.next_obs), noise, self.target_noise,
+                self.target_noise_clip)
+            next_q, next_phi = self.critic_target.features(batch.next_obs, next_action)
+            target = losses.td_target(batch.reward, batch.discount, next_q, self.gamma)
+
+        rep = self.representation if guided else "none"
+        at_policy = rep != "none" and self.rde_action == "policy"
+        if at_policy:  # one pass over [(s, a); (s, pi(s))] instead of two
+            q_all, phi_all = self.critic.features(torch.cat((obs, obs)),
+                                                  torch.cat((action, pi.detach())))
+            q, phi_rep = q_all[:, :obs.shape[0]], phi_all[:, obs.shape[0]:]
+        else:
+            q, phi_sa = self.critic.features(obs, action)
+            phi_rep = phi_sa
+        td = losses.critic_td_loss(q, target)
+        extra = torch.zeros((), device=self.device)
+        if rep == "rde":
+            extra = losses.rde_loss(phi_rep, retrieved["phi_sub"], self.alpha)
+        elif rep == "infonce":
+            extra = losses.infonce_loss(phi_rep, retrieved["phi_neighbours"],
+                                        retrieved["opt"], self.alpha, self.temperature)
+        elif self.peer_beta > 0:
+            extra = losses.peer_loss(phi_sa, next_phi, self.peer_beta)
+        critic_loss = td + extra
+        self.critic_opt.step(flat_grad(critic_loss, self.critic_params))
+
+        # ---- actor step (every d-th update): -Q1 (Eq. 2) plus GAG (Eq. 12 / Eq. 13).
+        actor_loss = gag = None
+        mu = self.mu() if guided else 0.0
+        if update_actor:
+            actor_loss = losses.actor_q_loss(self.critic.q1(obs, pi))
+            if guided:
+                gag = losses.gag_penalty(pi, retrieved["a_opt"], mu, self.gag_reduction)
+                actor_loss = actor_loss + gag
+            self.actor_opt.step(flat_grad(actor_loss, self.actor_params))
+            with torch.no_grad():
+                self.actor_target_flat.lerp_(self.actor_flat, self.tau)
+                self.critic_target_flat.lerp_(self.critic_flat, self.tau)
+        self.num_updates += 1
+
+        if not want_metrics:
+            return None
+        with torch.no_grad():
+            m = {
+                "train/critic_loss": critic_loss.detach(),
+                "train/td_loss": td.detach(),
+                "train/q1": q[0].mean(),
+                "train/target_q": target.mean(),
+            }
+            if q.shape[0] > 1:
+                m["train/q2"] = q[1].mean()
+            if rep == "rde":
+                m["train/rde_loss"] = extra.detach()
+            elif rep == "infonce":
+                m["train/infonce_loss"] = extra.detach()
+            elif self.peer_beta > 0:
+                m["train/peer_loss"] = extra.detach()
+            if actor_loss is not None:
+                m["train/actor_loss"] = actor_loss.detach()
+            if gag is not None:
+                m["train/gag_loss"] = gag.detach()
+            if self.uses_retrieval:
+                m["train/mu"] = torch.tensor(mu)
+            if retrieved is not None:
+                m["ira/distance_mean"] = retrieved["distances"].mean()
+                m["ira/distance_kth"] = retrieved["distances"][:, -1].mean()
+                m["ira/pi_minus_opt"] = (pi.detach() - retrieved["a_opt"]).abs().mean()
+                if "target_q" in retrieved:
+                    tq = retrieved["target_q"]
+                    m["ira/neighbour_q_mean"] = tq.mean()
+                    m["ira/neighbour_q_spread"] = (tq.max(1).values - tq.min(1).values).mean()
+                    m["ira/opt_is_nearest"] = (retrieved["opt"] == 0).float().mean()
+        return m
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor_flat.clone(), "critic": self.critic_flat.clone(),
+            "actor_target": self.actor_target_flat.clone(),
+            "critic_target": self.critic_target_flat.clone(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "generator": self.generator.get_state(), "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            flat = getattr(self, f"{name}_flat")
+            if state[name].shape != flat.shape:
+                raise ValueError(f"checkpoint {name} has {state[name].numel()} parameters, the "
+                                 f"config builds {flat.numel()}")
+            flat.copy_(state[name])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.generator.set_state(state["generator"])
+        self.num_updates = int(state["num_updates"])
+
+    def parameters_finite(self) -> bool:
+        """Whether all online weights are finite (a host sync: call at a cadence)."""
+        return bool(torch.isfinite(self.actor_flat).all() and
+                    torch.isfinite(self.critic_flat).all())

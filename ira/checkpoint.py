@@ -1,0 +1,114 @@
+"""Atomic checkpoints with no pickle on load.
+
+`save` writes to a temporary file in the same directory, fsyncs it, keeps the previous
+checkpoint as `checkpoint.prev.pt`, then renames the new one into place: a kill at any
+moment leaves at least one complete checkpoint. `load` uses `torch.load(weights_only=True)`,
+which accepts only tensors and plain containers, and turns any failure into
+`CheckpointError` with a message that says what to do.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from typing import Any
+
+import numpy as np
+import torch
+
+NAME = "checkpoint.pt"
+PREVIOUS = "checkpoint.prev.pt"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be read or does not match the run."""
+
+
+def path_in(workdir: str) -> str:
+    return os.path.join(workdir, NAME)
+
+
+def exists(workdir: str) -> bool:
+    return os.path.exists(path_in(workdir))
+
+
+def save(workdir: str, state: dict[str, Any]) -> str:
+    final = path_in(workdir)
+    tmp = final + f".tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    if os.path.exists(final):
+        prev = os.path.join(workdir, PREVIOUS)
+        if os.path.exists(prev):
+            os.remove(prev)
+        os.link(final, prev)
+    os.replace(tmp, final)
+    dir_fd = os.open(workdir, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return final
+
+
+def load(workdir: str) -> dict[str, Any]:
+    path = path_in(workdir)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure means the file is unusable
+        prev = os.path.join(workdir, PREVIOUS)
+        hint = (f"restore it from {prev} (mv {prev} {path})" if os.path.exists(prev)
+                else "delete it or pass --fresh to start over")
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated "
+                              f"({type(e).__name__}): {hint}") from None
+
+
+# ---------------------------------------------------------------- RNG states as plain data
+def _plain(value: Any) -> Any:
+    """numpy arrays -> tensors, tuples -> lists, recursively (weights_only-safe)."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value.copy())
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+def global_rng_state() -> dict[str, Any]:
+    return {"python": _plain(random.getstate()),
+            "numpy": _plain(np.random.get_state(legacy=False)),
+            "torch": torch.get_rng_state()}
+
+
+def set_global_rng_state(state: dict[str, Any]) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    np_state = dict(state["numpy"])
+    np_state["state"] = {"key": np.asarray(np_state["state"]["key"].numpy(), dtype=np.uint32),
+                         "pos": int(np_state["state"]["pos"])}
+    np.random.set_state(np_state)
+    torch.set_rng_state(state["torch"])
+
+
+def generator_state(rng: np.random.Generator) -> dict[str, Any]:
+    return _plain(rng.bit_generator.state)
+
+
+def set_generator_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
+    rng.bit_generator.state = state
+
+
+def random_state_to_plain(rs: np.random.RandomState) -> list:
+    return _plain(rs.get_state())
+
+
+def random_state_from_plain(rs: np.random.RandomState, state: list) -> None:
+    name, keys, pos, has_gauss, cached = state
+    rs.set_state((name, np.asarray(keys.numpy(), dtype=np.uint32), pos, has_gauss, cached))

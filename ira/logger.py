@@ -1,0 +1,234 @@
+"""One logging interface, several sinks.
+
+The loop and the learner emit plain data to a `Logger`; the logger fans it out to the
+sinks the config switched on. A sink implements any of the hooks below (the base class
+makes each one a no-op), so the loop never knows which sinks exist:
+
+- `scalars(clock, values)`: a dict of namespaced floats (`train/critic_loss`, `eval/return`);
+- `episode(clock, record)`: a finished evaluation episode with its per-step arrays;
+- `probe(clock, data)`: retrieval diagnostics for the fixed probe states;
+- `text(clock, message)`: a line for humans;
+- `flush()` / `close()`; `position()` / `truncate(position)` for exact resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+
+@dataclasses.dataclass(frozen=True)
+class Clock:
+    """Where the run is: policy steps, simulator frames, gradient updates, wall time (s)."""
+
+    step: int
+    frame: int
+    update: int
+    wall: float = 0.0
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """One evaluation episode, T policy steps.
+
+    obs [T, O], action [T, A], reward [T], discount [T], q [T, E] (online critics at
+    (s_t, a_t)), mc_return [T] (discounted Monte-Carlo return from t, with the config's
+    discount), and optionally: neighbours [T, K, A], distances [T, K], neighbour_q [T, K]
+    (min target-Q), images (list of (t, [H, W, 3] uint8)), body_pos [T, nbody, 3] and
+    body_quat [T, nbody, 4] (wxyz) for the 3D scene.
+    """
+
+    index: int  # which evaluation episode of this evaluation (0-based)
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    discount: np.ndarray
+    q: np.ndarray
+    mc_return: np.ndarray
+    frames_per_step: int
+    neighbours: np.ndarray | None = None
+    distances: np.ndarray | None = None
+    neighbour_q: np.ndarray | None = None
+    images: list[tuple[int, np.ndarray]] = dataclasses.field(default_factory=list)
+    body_pos: np.ndarray | None = None
+    body_quat: np.ndarray | None = None
+
+    @property
+    def length(self) -> int:
+        return int(self.reward.shape[0])
+
+    @property
+    def total_return(self) -> float:
+        return float(self.reward.sum())
+
+
+class Sink:
+    """Base class: every hook is a no-op."""
+
+    def scalars(self, clock: Clock, values: dict[str, float]) -> None: ...
+
+    def episode(self, clock: Clock, record: EpisodeRecord) -> None: ...
+
+    def probe(self, clock: Clock, data: dict[str, Any]) -> None: ...
+
+    def text(self, clock: Clock, message: str) -> None: ...
+
+    def flush(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def position(self) -> Any:
+        return None
+
+    def truncate(self, position: Any) -> None: ...
+
+
+def to_float(value: Any) -> float:
+    if isinstance(value, torch.Tensor):
+        return float(value.detach().cpu())
+    return float(value)
+
+
+class Logger:
+    def __init__(self, sinks: list[Sink]):
+        self.sinks = list(sinks)
+
+    def scalars(self, clock: Clock, values: dict[str, Any]) -> None:
+        floats = {k: to_float(v) for k, v in values.items()}  # one host sync per key here
+        for s in self.sinks:
+            s.scalars(clock, floats)
+
+    def episode(self, clock: Clock, record: EpisodeRecord) -> None:
+        for s in self.sinks:
+            s.episode(clock, record)
+
+    def probe(self, clock: Clock, data: dict[str, Any]) -> None:
+        for s in self.sinks:
+            s.probe(clock, data)
+
+    def text(self, clock: Clock, message: str) -> None:
+        for s in self.sinks:
+            s.text(clock, message)
+
+    def flush(self) -> None:
+        for s in self.sinks:
+            s.flush()
+
+    def close(self) -> None:
+        for s in self.sinks:
+            s.close()
+
+    def positions(self) -> dict[str, Any]:
+        return {type(s).__name__: s.position() for s in self.sinks}
+
+    def truncate(self, positions: dict[str, Any]) -> None:
+        for s in self.sinks:
+            if type(s).__name__ in positions:
+                s.truncate(positions[type(s).__name__])
+
+
+class JsonlSink(Sink):
+    """Scalars as JSON lines: {"step", "frame", "update", "wall", key: value, ...}.
+
+    Written to `metrics.jsonl`, except `eval/*` rows which go to `evals.jsonl`. Every row
+    is flushed, so a killed run loses at most the row being written; `truncate` cuts the
+    files back to a checkpoint's positions on resume so no row is duplicated.
+    """
+
+    def __init__(self, workdir: str):
+        self.paths = {"metrics": os.path.join(workdir, "metrics.jsonl"),
+                      "evals": os.path.join(workdir, "evals.jsonl")}
+        self.files = {k: open(p, "a", encoding="utf-8") for k, p in self.paths.items()}
+
+    def scalars(self, clock: Clock, values: dict[str, float]) -> None:
+        target = "evals" if any(k.startswith("eval/") for k in values) else "metrics"
+        row = {"step": clock.step, "frame": clock.frame, "update": clock.update,
+               "wall": round(clock.wall, 3)}
+        row.update({k: (v if np.isfinite(v) else str(v)) for k, v in values.items()})
+        f = self.files[target]
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+
+    def flush(self) -> None:
+        for f in self.files.values():
+            f.flush()
+            os.fsync(f.fileno())
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+
+    def position(self) -> dict[str, int]:
+        for f in self.files.values():
+            f.flush()
+        return {k: os.path.getsize(p) for k, p in self.paths.items()}
+
+    def truncate(self, position: dict[str, int]) -> None:
+        for k, size in position.items():
+            f = self.files[k]
+            f.flush()
+            if os.path.getsize(self.paths[k]) > size:
+                f.truncate(size)
+            f.seek(0, os.SEEK_END)
+
+
+class ConsoleSink(Sink):
+    """A tqdm progress bar (steps/s, ETA, last evaluation return) and summary lines."""
+
+    def __init__(self, total_steps: int, initial_step: int = 0, progress: bool = True,
+                 every: int = 10_000, stream=None):
+        self.stream = stream or sys.stderr
+        self.every = every
+        self.last_eval: float | None = None
+        self.bar = None
+        self._last_print = -1
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total_steps, initial=initial_step, unit="step",
+                            dynamic_ncols=True, file=self.stream, mininterval=1.0,
+                            smoothing=0.05)
+        self._step = initial_step
+
+    def advance(self, step: int) -> None:
+        if self.bar is not None and step > self._step:
+            self.bar.update(step - self._step)
+        self._step = step
+
+    def scalars(self, clock: Clock, values: dict[str, float]) -> None:
+        self.advance(clock.step)
+        if "eval/return" in values:
+            self.last_eval = values["eval/return"]
+            if self.bar is not None:
+                self.bar.set_postfix(eval_return=f"{self.last_eval:.1f}", refresh=False)
+            self.text(clock, f"eval at step {clock.step} (frame {clock.frame}): return "
+                      f"{values['eval/return']:.1f} +- {values.get('eval/return_std', 0):.1f}")
+        elif self.every and clock.step // self.every != self._last_print // self.every and \
+                "train/critic_loss" in values:
+            self._last_print = clock.step
+            shown = {k.split("/", 1)[1]: v for k, v in values.items()
+                     if k in ("train/critic_loss", "train/actor_loss", "train/q1",
+                              "train/episode_return")}
+            self.text(clock, f"step {clock.step}: " +
+                      ", ".join(f"{k} {v:.3g}" for k, v in shown.items()))
+
+    def text(self, clock: Clock, message: str) -> None:
+        if self.bar is not None:
+            self.bar.write(message, file=self.stream)
+        else:
+            print(message, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def wall_clock() -> float:
+    return time.time()

@@ -1,0 +1,252 @@
+"""The training loop: act, store, update, evaluate, checkpoint.
+
+Checkpoints are taken only at episode boundaries (after the last step of an episode and
+before the next reset), where the whole environment state is the task's RNG: that makes a
+resumed run continue bit-identically without snapshotting MuJoCo's internal state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ira import checkpoint as ckpt
+from ira import configlib
+from ira.agent import Agent
+from ira.buffers import ActionBuffer, ReplayBuffer
+from ira.envs import DMCEnv
+from ira.evaluation import evaluate
+from ira.logger import Clock, Logger
+
+EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed is seed + this
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, a weight or an observation became NaN or infinite."""
+
+
+@dataclasses.dataclass
+class RunState:
+    """Counters that a checkpoint restores."""
+
+    step: int = 0  # policy steps taken
+    frame: int = 0  # simulator frames
+    episode: int = 0  # training episodes finished
+    evals: list = dataclasses.field(default_factory=list)  # [step, frame, mean, std]
+    wall_offset: float = 0.0  # wall seconds spent before this process started
+
+
+def build_index(config, action_buffer: ActionBuffer, device: torch.device):
+    from ira.retrieval import KNNIndex
+
+    return KNNIndex(action_buffer, metric=config.ira.metric, device=device,
+                    backend=config.ira.retrieval_backend)
+
+
+class Trainer:
+    def __init__(self, config, workdir: str, seed: int, device: torch.device, logger: Logger,
+                 hooks=None, raw_config: dict | None = None):
+        self.config, self.workdir, self.seed, self.device = config, workdir, seed, device
+        self.raw_config = raw_config if raw_config is not None else config.to_dict()
+        self.logger = logger
+        self.hooks = hooks  # optional extra evaluation recording (rendering, 3D scene)
+        self.spec = configlib.spec_of(config)
+        env_cfg = config.env
+        self.env = DMCEnv(env_cfg.domain, env_cfg.task, seed, env_cfg.action_repeat,
+                          env_cfg.time_limit)
+        self.eval_env = DMCEnv(env_cfg.domain, env_cfg.task, seed + EVAL_SEED_OFFSET,
+                               env_cfg.action_repeat, env_cfg.time_limit)
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        self.replay = ReplayBuffer(min(config.agent.replay_size, config.num_steps), obs_dim,
+                                   act_dim, seed + 2)
+        self.action_buffer = index = None
+        if self.spec.retrieval:
+            self.action_buffer = ActionBuffer(config.ira.buffer_size, act_dim)
+            index = build_index(config, self.action_buffer, device)
+        self.agent = Agent(config, obs_dim, act_dim, seed, device, self.action_buffer, index)
+        self.rng = np.random.default_rng(seed + 3)  # random start actions and exploration
+        self.state = RunState()
+        self._obs: np.ndarray | None = None  # None: the next step starts with a reset
+        self._episode_return = 0.0
+        self._start_wall = time.time()
+
+    # ------------------------------------------------------------------ clock
+    def clock(self) -> Clock:
+        return Clock(self.state.step, self.state.frame, self.agent.num_updates,
+                     self.state.wall_offset + time.time() - self._start_wall)
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> dict[str, Any]:
+        c = self.config
+        log_every = c.log_every
+        while self.state.step < c.num_steps:
+            self._env_step()
+            if self.state.step > c.start_steps:
+                for _ in range(c.updates_per_step):
+                    want = (self.agent.num_updates + 1) % log_every == 0
+                    metrics = self.agent.update(self.replay.sample(c.agent.batch_size,
+                                                                   self.device), want)
+                    if metrics is not None:
+                        self._log_train(metrics)
+            if self.state.step % c.eval_every == 0:
+                self.run_evaluation()
+            if self._obs is None and self._checkpoint_due():
+                self.save_checkpoint()
+        if self._last_checkpoint_step != self.state.step:
+            self.save_checkpoint()
+        return self.summary()
+
+    def _env_step(self) -> None:
+        c = self.config
+        if self._obs is None:
+            self._obs = self.env.reset()
+            self._episode_return = 0.0
+        obs = self._obs
+        if self.state.step < c.start_steps:
+            action = self.rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
+        else:
+            action = self.agent.act(obs, self.rng)
+        step = self.env.step(action)
+        if not np.all(np.isfinite(step.obs)) or not np.isfinite(step.reward):
+            raise NonFiniteError(
+                f"the environment returned a non-finite observation or reward at step "
+                f"{self.state.step}: the simulation diverged; the last checkpoint is intact")
+        self.replay.add(obs, action, step.reward, step.discount, step.obs)
+        if self.action_buffer is not None and c.ira.buffer_fill == "env":
+            self.action_buffer.add(action)
+        self.state.step += 1
+        self.state.frame += step.frames
+        self._episode_return += step.reward
+        self._obs = step.obs
+        if step.last:
+            self.state.episode += 1
+            self.logger.scalars(self.clock(), {"train/episode_return": self._episode_return,
+                                               "train/episode": self.state.episode})
+            self._obs = None
+
+    def _log_train(self, metrics: dict[str, torch.Tensor]) -> None:
+        values = {k: float(v) for k, v in metrics.items()}
+        bad = [k for k, v in values.items() if not np.isfinite(v)]
+        if bad or not self.agent.parameters_finite():
+            raise NonFiniteError(
+                f"non-finite {', '.join(bad) or 'network weights'} at update "
+                f"{self.agent.num_updates}: lower the learning rates or the loss weights; the "
+                "last checkpoint is intact")
+        now = time.time()
+        if hasattr(self, "_last_rate_t"):
+            dt = now - self._last_rate_t
+            values["perf/updates_per_s"] = (self.agent.num_updates - self._last_rate_u) / dt
+        self._last_rate_t, self._last_rate_u = now, self.agent.num_updates
+        self.logger.scalars(self.clock(), values)
+
+    # ------------------------------------------------------------------ evaluation
+    def run_evaluation(self) -> None:
+        c = self.config
+        t0 = time.time()
+        hooks = self.hooks
+        result = evaluate(self.agent, self.eval_env, c.eval_episodes, c.agent.discount,
+                          record=hooks.episodes_to_record(self) if hooks else 1,
+                          render=hooks.render_fn(self) if hooks else None,
+                          bodies=hooks.bodies_fn(self) if hooks else None)
+        clock = self.clock()
+        self.state.evals.append([clock.step, clock.frame, result.mean, result.std])
+        values = {"eval/return": result.mean, "eval/return_std": result.std,
+                  "eval/length": float(np.mean(result.lengths)),
+                  "eval/seconds": time.time() - t0}
+        rec = result.records[0] if result.records else None
+        if rec is not None:  # the overestimation gap on the recorded episode
+            values["eval/q_mean"] = float(rec.q.min(axis=1).mean())
+            values["eval/mc_return_mean"] = float(rec.mc_return.mean())
+            values["eval/overestimation"] = float((rec.q.min(axis=1) - rec.mc_return).mean())
+        self.logger.scalars(clock, values)
+        for r in result.records:
+            self.logger.episode(clock, r)
+        if hooks:
+            hooks.after_evaluation(self, clock)
+
+    def score(self) -> float | None:
+        """Mean of the last `score_last_evals` evaluation returns (the paper's score)."""
+        if not self.state.evals:
+            return None
+        last = self.state.evals[-self.config.score_last_evals:]
+        return float(np.mean([e[2] for e in last]))
+
+    def summary(self) -> dict[str, Any]:
+        clock = self.clock()
+        return {"step": clock.step, "frame": clock.frame, "updates": clock.update,
+                "wall_seconds": clock.wall, "score": self.score(),
+                "last_eval": self.state.evals[-1][2] if self.state.evals else None,
+                "num_evals": len(self.state.evals)}
+
+    # ------------------------------------------------------------------ checkpoints
+    _last_checkpoint_step = 0
+
+    def _checkpoint_due(self) -> bool:
+        """A multiple of checkpoint_every was passed since the last checkpoint."""
+        every = self.config.checkpoint_every
+        return self.state.step // every > self._last_checkpoint_step // every
+
+    def save_checkpoint(self) -> None:
+        if not self.agent.parameters_finite():
+            raise NonFiniteError("network weights are not finite; the checkpoint was not "
+                                 "overwritten, the last good one is intact")
+        self.logger.flush()
+        state = {
+            "format": 1,
+            "config": configlib.to_json(self.config),
+            "config_raw": json.dumps(self.raw_config, sort_keys=True),
+            "run": dataclasses.asdict(self.state) | {"wall_offset": self.clock().wall},
+            "agent": self.agent.state_dict(),
+            "replay": self.replay.state_dict(),
+            "action_buffer": self.action_buffer.state_dict() if self.action_buffer else None,
+            "rng": {"loop": ckpt.generator_state(self.rng), "global": ckpt.global_rng_state(),
+                    "env": ckpt.random_state_to_plain(self.env.task_random),
+                    "eval_env": ckpt.random_state_to_plain(self.eval_env.task_random)},
+            "mid_episode": self._obs is not None,
+            "logger": json.dumps(self.logger.positions()),
+        }
+        ckpt.save(self.workdir, state)
+        self._last_checkpoint_step = self.state.step
+
+    def load_checkpoint(self, state: dict[str, Any]) -> None:
+        if state.get("format") != 1:
+            raise ckpt.CheckpointError("checkpoint format not recognised: pass --fresh to start "
+                                       "over in a new workdir")
+        if state["mid_episode"]:
+            raise ckpt.CheckpointError("checkpoint was taken mid-episode, which cannot be "
+                                       "resumed exactly: pass --fresh to start over")
+        run = state["run"]
+        self.state = RunState(step=run["step"], frame=run["frame"], episode=run["episode"],
+                              evals=[list(e) for e in run["evals"]],
+                              wall_offset=run["wall_offset"])
+        self._start_wall = time.time()
+        self.agent.load_state_dict(state["agent"])
+        self.replay.load_state_dict(state["replay"])
+        if self.action_buffer is not None:
+            self.action_buffer.load_state_dict(state["action_buffer"])
+        rng = state["rng"]
+        ckpt.set_generator_state(self.rng, rng["loop"])
+        ckpt.set_global_rng_state(rng["global"])
+        ckpt.random_state_from_plain(self.env.task_random, rng["env"])
+        ckpt.random_state_from_plain(self.eval_env.task_random, rng["eval_env"])
+        self.logger.truncate(json.loads(state["logger"]))
+        self._obs = None
+        self._last_checkpoint_step = self.state.step
+
+    def close(self) -> None:
+        self.env.close()
+        self.eval_env.close()
+
+
+def write_json(path: str, data: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)

@@ -1,0 +1,175 @@
+r"""Trains one agent on one dm_control task.
+
+  python -m ira.main --config=configs/cheetah.py                 # IRA on cheetah-run
+  python -m ira.main --config=configs/cheetah.py:td3 --seed=1    # TD3 (any algorithm name)
+  python -m ira.main --config=configs/walker.py --config.ira.k=5 --config.num_steps=100000
+
+Run-level settings are flags; everything about the algorithm and the task is in the
+config, overridable as --config.a.b=value. Starting on a workdir that holds a checkpoint
+resumes it (pass --fresh to start over; the old files are moved aside, never deleted).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Path to a config file, optionally with :algorithm (e.g. "
+    "configs/cheetah.py:td3). Override fields with --config.a.b=value.", lock_config=True)
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Run directory. Default: runs/<domain>-<task>/<algorithm>/seed<seed>.")
+_SEED = flags.DEFINE_integer("seed", 0, "Seeds the networks, the replay sampling, the "
+                             "exploration and both environments.")
+_DEVICE = flags.DEFINE_enum("device", "auto", ["auto", "cpu", "cuda"],
+                            "auto: CUDA when available, else CPU.")
+_THREADS = flags.DEFINE_integer("threads", 0, "torch intra-op threads (0: torch's default).")
+_FRESH = flags.DEFINE_bool("fresh", False, "Start over even if the workdir holds a checkpoint "
+                           "(existing files are moved to <workdir>/previous-<time>/).")
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+def _fail(message: str, status: int = 2) -> None:
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    sys.exit(status)
+
+
+def _parse_flags(argv: list[str]) -> list[str]:
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        msg = str(e).splitlines()[0]
+        if "config" in msg:
+            msg += " (the fields and their types are in configs/base.py)"
+        _fail(msg)
+    return []
+
+
+def _check_writable(workdir: str) -> None:
+    try:
+        os.makedirs(workdir, exist_ok=True)
+        probe = os.path.join(workdir, f".write-test-{os.getpid()}")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as e:
+        raise UsageError(f"cannot write to workdir {workdir!r} ({e.strerror}): pass a writable "
+                         "--workdir") from None
+
+
+_RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "metrics.jsonl", "evals.jsonl",
+              "config.json", "meta.json", "summary.json", "recording.rrd", "mcap", "recordings")
+
+
+def _move_aside(workdir: str) -> str | None:
+    present = [n for n in os.listdir(workdir) if n in _RUN_FILES or n.startswith("recording")]
+    if not present:
+        return None
+    dest = os.path.join(workdir, time.strftime("previous-%Y%m%d-%H%M%S"))
+    os.makedirs(dest)
+    for name in present:
+        shutil.move(os.path.join(workdir, name), os.path.join(dest, name))
+    return dest
+
+
+def main(argv: list[str]) -> None:
+    del argv
+    from absl import logging
+
+    if not flags.FLAGS["verbosity"].present:
+        logging.set_verbosity(logging.ERROR)  # dm_control's model-compiler deprecation notes
+    import torch
+
+    from ira import checkpoint as ckpt
+    from ira import configlib, runinfo
+    from ira.buffers import BufferTooLargeError
+    from ira.loop import NonFiniteError, Trainer, write_json
+    from ira.rendering import RenderingUnavailableError
+
+    if _CONFIG.value is None:
+        _fail("pass --config=configs/<task>.py (e.g. --config=configs/cheetah.py)")
+    try:
+        raw_config = _CONFIG.value.to_dict()
+        config = configlib.resolve(_CONFIG.value)
+    except configlib.ConfigError as e:
+        _fail(str(e))
+    seed = _SEED.value
+    workdir = _WORKDIR.value or os.path.join(
+        "runs", f"{config.env.domain}-{config.env.task}", config.algorithm, f"seed{seed}")
+    if _DEVICE.value == "cuda" and not torch.cuda.is_available():
+        _fail("--device=cuda but CUDA is not available: pass --device=cpu or auto")
+    device = torch.device("cuda" if _DEVICE.value == "cuda" or (
+        _DEVICE.value == "auto" and torch.cuda.is_available()) else "cpu")
+    if _THREADS.value > 0:
+        torch.set_num_threads(_THREADS.value)
+
+    trainer = None
+    try:
+        _check_writable(workdir)
+        resume_state = None
+        if ckpt.exists(workdir) and not _FRESH.value:
+            resume_state = ckpt.load(workdir)
+            saved_raw = configlib.json.loads(resume_state["config_raw"])
+            diff = configlib.differing_keys(saved_raw, raw_config)
+            if diff:
+                raise UsageError(
+                    f"{workdir} holds a run with a different config ({', '.join(diff)}): use "
+                    "the same config to resume, another --workdir, or --fresh")
+            # The budget may change on resume; everything else comes from the checkpoint.
+            config = configlib.with_budget(configlib.json.loads(resume_state["config"]), config)
+        else:
+            moved = _move_aside(workdir)
+            if moved:
+                print(f"moved the previous run's files to {moved}", file=sys.stderr)
+        torch.manual_seed(seed)
+        from ira import sinks
+
+        start_step = resume_state["run"]["step"] if resume_state is not None else 0
+        logger, hooks = sinks.build(config, workdir, seed, start_step=start_step)
+        write_json(os.path.join(workdir, "config.json"), config.to_dict())
+        write_json(os.path.join(workdir, "meta.json"),
+                   runinfo.metadata(seed=seed, device=str(device), workdir=workdir))
+        trainer = Trainer(config, workdir, seed, device, logger, hooks, raw_config=raw_config)
+        clock = trainer.clock()
+        if resume_state is not None:
+            trainer.load_checkpoint(resume_state)
+            clock = trainer.clock()
+            logger.text(clock, f"resuming {workdir} from step {clock.step} "
+                        f"(frame {clock.frame}, {len(trainer.state.evals)} evaluations)")
+        else:
+            logger.text(clock, f"training {config.algorithm} on {config.env.domain}-"
+                        f"{config.env.task}, seed {seed}, {device}, into {workdir}")
+        summary = trainer.run()
+        write_json(os.path.join(workdir, "summary.json"), summary)
+        logger.text(trainer.clock(), f"done: score (mean of the last "
+                    f"{config.score_last_evals} evaluations) {summary['score']}")
+        logger.close()
+    except (UsageError, ckpt.CheckpointError, RenderingUnavailableError,
+            BufferTooLargeError) as e:
+        _fail(str(e))
+    except NonFiniteError as e:
+        _fail(str(e), status=3)
+    except OSError as e:
+        if e.errno == 28:  # ENOSPC
+            _fail(f"the disk holding {workdir} is full: free space and rerun the same command "
+                  "to resume from the last checkpoint", status=4)
+        raise
+    finally:
+        if trainer is not None:
+            trainer.close()
+
+
+def run() -> None:
+    app.run(main, flags_parser=_parse_flags)
+
+
+if __name__ == "__main__":
+    run()

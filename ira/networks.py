@@ -1,0 +1,126 @@
+"""Actor and an ensemble of critics evaluated as one batched network.
+
+The E critics (E = 2 for TD3's twin critics, 1 for DDPG) share one set of stacked weights
+`[E, in, out]`, so a forward pass over all of them is three `baddbmm` calls instead of
+3 E small matmuls. Every network keeps its parameters as views into one flat vector
+(`flatten_parameters_`), so that the optimizer step and the Polyak update are one vector
+operation each instead of one per tensor. Initialisation matches `torch.nn.Linear`
+(uniform in +-1/sqrt(fan_in) for weights and biases), as in Fujimoto et al.'s TD3.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def flatten_parameters_(module: nn.Module) -> torch.Tensor:
+    """Re-binds every parameter of `module` as a view into one new flat vector.
+
+    Returns the flat vector [P] (not itself a parameter). In-place updates of it change
+    the module's parameters; autograd still sees the original leaf parameters.
+    """
+    params = list(module.named_parameters())
+    flat = torch.cat([p.detach().reshape(-1) for _, p in params])
+    offset = 0
+    for name, p in params:
+        n = p.numel()
+        owner = module
+        *path, leaf = name.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        setattr(owner, leaf, nn.Parameter(flat[offset:offset + n].view_as(p),
+                                          requires_grad=p.requires_grad))
+        offset += n
+    return flat
+
+
+def flat_grad(loss: torch.Tensor, params: list[nn.Parameter]) -> torch.Tensor:
+    """d loss / d params, concatenated in parameter order: [P]."""
+    grads = torch.autograd.grad(loss, params)
+    return torch.cat([g.reshape(-1) for g in grads])
+
+
+def _uniform_(t: torch.Tensor, fan_in: int, generator: torch.Generator | None) -> None:
+    bound = 1.0 / math.sqrt(fan_in)
+    with torch.no_grad():
+        t.uniform_(-bound, bound, generator=generator)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: obs [B, obs_dim] -> tanh-squashed action [B, act_dim]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256),
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        sizes = (obs_dim, *hidden, act_dim)
+        self.layers = nn.ModuleList(nn.Linear(i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        for layer in self.layers:
+            _uniform_(layer.weight, layer.in_features, generator)
+            _uniform_(layer.bias, layer.in_features, generator)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        return torch.tanh(self.layers[-1](x))
+
+
+class EnsembleCritic(nn.Module):
+    """E state-action value networks with stacked weights.
+
+    Each member is an MLP on concat(obs, action) with ReLU hidden layers; its penultimate
+    activation (the output of the last hidden ReLU) is the representation phi(s, a) of the
+    paper's Eq. 3 (Q = <phi(s, a; theta_+), theta_->).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 2,
+                 hidden: tuple[int, ...] = (256, 256),
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        self.num_members = num_members
+        sizes = (obs_dim + act_dim, *hidden, 1)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            w = torch.empty(num_members, fan_in, fan_out)
+            b = torch.empty(num_members, 1, fan_out)
+            for e in range(num_members):  # same draw order as E separate nn.Linear layers
+                _uniform_(w[e], fan_in, generator)
+                _uniform_(b[e], fan_in, generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def _inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """concat(obs, action) as [E, N, obs_dim + act_dim]; inputs may be [N, .] or [E, N, .]."""
+        if obs.dim() != action.dim():  # one input shared by all members, one per member
+            if obs.dim() == 2:
+                obs = obs.expand(action.shape[0], -1, -1)
+            else:
+                action = action.expand(obs.shape[0], -1, -1)
+        x = torch.cat((obs, action), dim=-1)
+        return x.expand(self.num_members, -1, -1) if x.dim() == 2 else x
+
+    def features(self, obs: torch.Tensor, action: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (q [E, N], phi [E, N, hidden[-1]]) for obs [N, O] and action [N, A]
+        (either may also be [E, N, .] to give each member its own inputs)."""
+        h = self._inputs(obs, action)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = F.relu(torch.baddbmm(b, h, w))
+        q = torch.baddbmm(self.biases[-1], h, self.weights[-1]).squeeze(-1)
+        return q, h
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """q [E, N] for obs [N, O] and action [N, A]."""
+        return self.features(obs, action)[0]
+
+    def q1(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The first member only, q [N] (the actor's objective in TD3 uses Q1 alone)."""
+        h = torch.cat((obs, action), dim=-1)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = F.relu(torch.addmm(b[0], h, w[0]))
+        return torch.addmm(self.biases[-1][0], h, self.weights[-1][0]).squeeze(-1)

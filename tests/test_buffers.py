@@ -1,0 +1,73 @@
+"""Replay and explored-action buffers: FIFO order, sampling, state round trips."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ira.buffers import ActionBuffer, BufferTooLargeError, ReplayBuffer
+
+
+def _fill(buf, n, obs_dim=3, act_dim=2):
+    for i in range(n):
+        o = np.full(obs_dim, i, np.float32)
+        buf.add(o, np.full(act_dim, -i, np.float32), float(i), 1.0 if i % 7 else 0.0, o + 0.5)
+
+
+def test_replay_ring_overwrites_oldest_and_samples_consistent_rows():
+    buf = ReplayBuffer(10, 3, 2, seed=0)
+    _fill(buf, 25)
+    assert buf.size == 10 and buf.ptr == 5
+    assert sorted(buf.reward.tolist()) == list(range(15, 25))
+    b = buf.sample(64)
+    assert b.obs.shape == (64, 3) and b.action.shape == (64, 2) and b.reward.shape == (64,)
+    assert torch.equal(b.obs[:, 0], b.reward) and torch.equal(b.action[:, 0], -b.reward)
+    assert torch.equal(b.next_obs, b.obs + 0.5)
+    assert torch.equal(b.discount, (b.reward % 7 != 0).float())
+
+
+def test_replay_sampling_is_seeded_and_state_round_trips():
+    a, b = ReplayBuffer(50, 3, 2, seed=1), ReplayBuffer(50, 3, 2, seed=1)
+    _fill(a, 30)
+    _fill(b, 30)
+    assert torch.equal(a.sample(8).obs, b.sample(8).obs)
+    c = ReplayBuffer(50, 3, 2, seed=99)
+    c.load_state_dict(a.state_dict())
+    assert torch.equal(c.sample(8).obs, a.sample(8).obs)
+
+
+def test_replay_refuses_empty_and_impossible_sizes():
+    with pytest.raises(RuntimeError):
+        ReplayBuffer(5, 1, 1, 0).sample(1)
+    with pytest.raises(ValueError):
+        ReplayBuffer(0, 1, 1, 0)
+    with pytest.raises(BufferTooLargeError, match="lower its size"):
+        ReplayBuffer(10**13, 67, 21, 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(cap=st.integers(1, 20), chunks=st.lists(st.integers(1, 30), min_size=1, max_size=8))
+def test_action_buffer_keeps_exactly_the_newest(cap, chunks):
+    buf = ActionBuffer(cap, 1)
+    history, seen = [], 0
+    for m in chunks:
+        vals = np.arange(len(history), len(history) + m, dtype=np.float32)[:, None]
+        buf.add(vals)
+        history.extend(vals[:, 0].tolist())
+        new_slots = buf.slots_since(seen)
+        expect_new = history[max(seen, len(history) - cap):]
+        assert buf.data[new_slots, 0].tolist() == expect_new
+        seen = buf.count
+    assert buf.count == len(history) and buf.size == min(cap, len(history))
+    assert sorted(buf.actions[:, 0].tolist()) == history[-cap:]
+
+
+def test_action_buffer_state_round_trip():
+    buf = ActionBuffer(4, 2)
+    buf.add(np.arange(12, dtype=np.float32).reshape(6, 2))
+    other = ActionBuffer(4, 2)
+    other.load_state_dict(buf.state_dict())
+    assert torch.equal(other.actions, buf.actions) and other.ptr == buf.ptr
+    with pytest.raises(ValueError):
+        ActionBuffer(5, 2).load_state_dict(buf.state_dict())

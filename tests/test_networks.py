@@ -1,0 +1,64 @@
+"""The batched critic ensemble and flat parameters against plain layers and hand values."""
+
+import torch
+from torch import nn
+
+from ira.networks import Actor, EnsembleCritic, flat_grad, flatten_parameters_
+
+
+def test_critic_hand_computed():
+    c = EnsembleCritic(1, 1, num_members=1, hidden=(2,))
+    with torch.no_grad():
+        c.weights[0].copy_(torch.tensor([[[1.0, -1.0], [2.0, 0.0]]]))
+        c.biases[0].copy_(torch.tensor([[[0.0, 0.5]]]))
+        c.weights[1].copy_(torch.tensor([[[1.0], [2.0]]]))
+        c.biases[1].copy_(torch.tensor([[[0.1]]]))
+    q, phi = c.features(torch.tensor([[1.0]]), torch.tensor([[0.5]]))
+    # x W1 + b1 = [2, -0.5] -> relu [2, 0] -> q = 2 + 0.1
+    assert torch.allclose(phi, torch.tensor([[[2.0, 0.0]]]))
+    assert torch.allclose(q, torch.tensor([[2.1]]))
+
+
+def test_ensemble_equals_separate_mlps():
+    torch.manual_seed(0)
+    c = EnsembleCritic(5, 3, num_members=2, hidden=(8, 8))
+    obs, act = torch.randn(7, 5), torch.rand(7, 3) * 2 - 1
+    q, phi = c.features(obs, act)
+    for e in range(2):
+        x = torch.cat([obs, act], 1)
+        h = torch.relu(x @ c.weights[0][e] + c.biases[0][e])
+        h = torch.relu(h @ c.weights[1][e] + c.biases[1][e])
+        assert torch.allclose(phi[e], h, atol=1e-6)
+        assert torch.allclose(q[e], (h @ c.weights[2][e] + c.biases[2][e]).squeeze(-1), atol=1e-6)
+    assert torch.allclose(c.q1(obs, act), q[0], atol=1e-6)
+    # per-member inputs [E, N, A]
+    acts = torch.stack([act, -act])
+    q2 = c(obs, acts)
+    assert torch.allclose(q2[1], c(obs, -act)[1], atol=1e-6)
+
+
+def test_init_matches_nn_linear_bounds():
+    c = EnsembleCritic(10, 6, 2, (256, 256))
+    bound = 1 / 16.0
+    assert c.weights[0].abs().max() <= 1 / 4.0 and c.weights[1].abs().max() <= bound
+    assert c.weights[1].abs().max() > 0.9 * bound
+    a = Actor(17, 6)
+    assert a.layers[1].weight.abs().max() <= bound
+
+
+def test_flatten_parameters_shares_storage_and_grads():
+    torch.manual_seed(0)
+    net = Actor(4, 2, (3,))
+    before = [p.detach().clone() for p in net.parameters()]
+    x = torch.randn(5, 4)
+    y0 = net(x)
+    flat = flatten_parameters_(net)
+    assert flat.numel() == sum(b.numel() for b in before)
+    assert torch.allclose(net(x), y0)
+    with torch.no_grad():
+        flat.add_(1.0)
+    assert all(torch.allclose(p, b + 1) for p, b in zip(net.parameters(), before))
+    params = list(net.parameters())
+    g = flat_grad(net(x).sum(), params)
+    ref = nn.utils.parameters_to_vector(torch.autograd.grad(net(x).sum(), params))
+    assert torch.allclose(g, ref)
