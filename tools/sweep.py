@@ -1,0 +1,151 @@
+r"""Launches a grid of training runs (tasks x algorithms x seeds x variants) on this machine.
+
+  python tools/sweep.py --root=runs/study --tasks=cheetah,walker --algorithms=td3,ira \
+      --seeds=0,1,2 --num_steps=125000 --parallel=2
+
+Each run is `python -m ira.main` in its own workdir `<root>/<domain>-<task>/<name>/seed<s>`,
+with its output in `stdout.log` there. A run whose summary.json shows the full budget is
+skipped; an interrupted one resumes from its checkpoint (the binary does that itself), so
+re-running the same sweep command continues where it stopped. `--variant name:key=value,...`
+adds config overrides under a name (e.g. `--variant k5:ira.k=5`).
+
+Backends: `LocalBackend` runs N subprocesses at once. A cluster backend only has to
+implement `Backend.run(jobs) -> list[int]` (e.g. submit each Job's argv to Ray or Slurm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TASK_FILES = {  # short name -> config file
+    "cheetah": "cheetah", "hopper": "hopper", "walker": "walker", "quadruped": "quadruped",
+    "humanoid": "humanoid", "reacher": "reacher", "cartpole_two_poles": "cartpole_two_poles",
+    "cartpole_balance": "cartpole_balance",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    name: str  # e.g. cheetah-run/td3/seed0
+    workdir: str
+    argv: list[str]
+    num_steps: int
+
+    def finished(self) -> bool:
+        path = os.path.join(self.workdir, "summary.json")
+        if not os.path.exists(path):
+            return False
+        with open(path) as f:
+            return json.load(f).get("step", 0) >= self.num_steps
+
+
+class Backend:
+    def run(self, jobs: list[Job]) -> list[int]:
+        raise NotImplementedError
+
+
+class LocalBackend(Backend):
+    """Runs up to `parallel` jobs at once as subprocesses, each with `threads` torch threads."""
+
+    def __init__(self, parallel: int, threads: int, nice: int = 0):
+        self.parallel, self.threads, self.nice = parallel, threads, nice
+
+    def run(self, jobs: list[Job]) -> list[int]:
+        pending, running, codes = list(jobs), {}, {}
+        while pending or running:
+            while pending and len(running) < self.parallel:
+                job = pending.pop(0)
+                os.makedirs(job.workdir, exist_ok=True)
+                log = open(os.path.join(job.workdir, "stdout.log"), "a")
+                env = dict(os.environ, OMP_NUM_THREADS=str(self.threads))
+                argv = [*job.argv, f"--threads={self.threads}"]
+                if self.nice:
+                    argv = ["nice", "-n", str(self.nice), *argv]
+                running[job.name] = (subprocess.Popen(argv, stdout=log, stderr=log, cwd=ROOT,
+                                                      env=env), log, time.time())
+                print(f"started {job.name}", flush=True)
+            time.sleep(2.0)
+            for name, (proc, log, t0) in list(running.items()):
+                if proc.poll() is not None:
+                    log.close()
+                    codes[name] = proc.returncode
+                    del running[name]
+                    print(f"{'finished' if proc.returncode == 0 else 'FAILED'} {name} "
+                          f"(exit {proc.returncode}, {time.time() - t0:.0f} s)", flush=True)
+        return [codes[j.name] for j in jobs]
+
+
+def make_jobs(root: str, tasks: list[str], algorithms: list[str], seeds: list[int],
+              num_steps: int, variants: dict[str, list[str]],
+              extra: list[str]) -> list[Job]:
+    jobs = []
+    for task, alg, (vname, overrides), seed in itertools.product(
+            tasks, algorithms, variants.items(), seeds):
+        if task not in TASK_FILES:
+            raise SystemExit(f"error: unknown task {task!r}: choose from {', '.join(TASK_FILES)}")
+        cfg_path = os.path.join("configs", f"{TASK_FILES[task]}.py")
+        sys.path.insert(0, ROOT)
+        import importlib
+
+        mod = importlib.import_module(f"configs.{TASK_FILES[task]}")
+        c = mod.get_config(alg)
+        name = f"{c.env.domain}-{c.env.task}/{alg}{'-' + vname if vname else ''}/seed{seed}"
+        workdir = os.path.join(root, name)
+        argv = [sys.executable, "-m", "ira.main", f"--config={cfg_path}:{alg}",
+                f"--seed={seed}", f"--workdir={workdir}", f"--config.num_steps={num_steps}",
+                "--config.logging.progress=False",
+                *[f"--config.{o}" for o in overrides], *extra]
+        jobs.append(Job(name, workdir, argv, num_steps))
+    return jobs
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", default="runs/sweep", help="parent of the run directories")
+    p.add_argument("--tasks", default="cheetah", help="comma list of " + ",".join(TASK_FILES))
+    p.add_argument("--algorithms", default="td3,ira", help="comma list of algorithm names")
+    p.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
+    p.add_argument("--num_steps", type=int, default=125_000,
+                   help="policy steps per run (x action repeat = simulator frames)")
+    p.add_argument("--variant", action="append", default=[],
+                   help="name:key=value,key=value config overrides (repeatable)")
+    p.add_argument("--parallel", type=int, default=2,
+                   help="runs at once (2 on a 2-core machine, one thread each: see "
+                   "bench/sweep_parallel.md)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    p.add_argument("--nice", type=int, default=0, help="niceness of the runs")
+    p.add_argument("--dry_run", action="store_true", help="print the commands only")
+    p.add_argument("extra", nargs="*", help="further flags for ira.main, after --")
+    a = p.parse_args()
+    variants = {"": []}
+    if a.variant:
+        variants = {}
+        for v in a.variant:
+            name, _, rest = v.partition(":")
+            variants[name] = [kv for kv in rest.split(",") if kv]
+    jobs = make_jobs(a.root, a.tasks.split(","), a.algorithms.split(","),
+                     [int(s) for s in a.seeds.split(",")], a.num_steps, variants, a.extra)
+    todo = [j for j in jobs if not j.finished()]
+    print(f"{len(jobs)} runs, {len(jobs) - len(todo)} finished, {len(todo)} to run", flush=True)
+    if a.dry_run:
+        for j in todo:
+            print(" ".join(j.argv))
+        return
+    codes = LocalBackend(a.parallel, a.threads, a.nice).run(todo)
+    failed = [j.name for j, c in zip(todo, codes) if c != 0]
+    if failed:
+        raise SystemExit(f"error: {len(failed)} runs failed: {', '.join(failed)} (see their "
+                         "stdout.log)")
+
+
+if __name__ == "__main__":
+    main()
