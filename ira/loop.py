@@ -63,7 +63,7 @@ class Trainer:
         self.eval_env = DMCEnv(env_cfg.domain, env_cfg.task, seed + EVAL_SEED_OFFSET,
                                env_cfg.action_repeat, env_cfg.time_limit)
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
-        self.replay = ReplayBuffer(min(config.agent.replay_size, config.num_steps), obs_dim,
+        self.replay = ReplayBuffer(config.agent.replay_size, obs_dim,
                                    act_dim, seed + 2)
         self.action_buffer = index = None
         if self.spec.retrieval:

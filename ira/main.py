@@ -50,6 +50,10 @@ def _parse_flags(argv: list[str]) -> list[str]:
         if "config" in msg:
             msg += " (the fields and their types are in configs/base.py)"
         _fail(msg)
+    except (AttributeError, KeyError) as e:  # ml_collections: an override of an unknown key
+        key = str(e).strip("\"'")
+        culprit = next((a for a in argv if a.startswith("--config.") and key in a), key)
+        _fail(f"unknown config key in {culprit}: check its spelling against configs/base.py")
     return []
 
 
@@ -94,11 +98,17 @@ def main(argv: list[str]) -> None:
     from ira.loop import NonFiniteError, Trainer, write_json
     from ira.rendering import RenderingUnavailableError
 
-    if _CONFIG.value is None:
+    loaded = _CONFIG.value
+    if loaded is None:
         _fail("pass --config=configs/<task>.py (e.g. --config=configs/cheetah.py)")
     try:
-        raw_config = _CONFIG.value.to_dict()
-        config = configlib.resolve(_CONFIG.value)
+        raw_config = loaded.to_dict()
+    except OSError as e:  # the config file does not exist or failed to import
+        detail = str(e).strip().splitlines()[-1].strip()
+        _fail(f"cannot load the config file ({detail}): pass an existing file such as "
+              "--config=configs/cheetah.py")
+    try:
+        config = configlib.resolve(loaded)
     except configlib.ConfigError as e:
         _fail(str(e))
     seed = _SEED.value

@@ -1,0 +1,80 @@
+"""Config resolution, validation messages, and proof that every field reaches the code."""
+
+import pytest
+
+from configs import base
+from ira import configlib
+from ira.configlib import ConfigError
+
+from .helpers import tiny_config
+
+
+def test_algorithm_defaults_resolve_and_explicit_values_win():
+    td3 = configlib.resolve(base.get_config(algorithm="td3"))
+    assert (td3.agent.num_critics, td3.agent.policy_delay, td3.agent.target_noise) == (2, 2, 0.2)
+    ddpg = configlib.resolve(base.get_config(algorithm="ddpg"))
+    assert (ddpg.agent.num_critics, ddpg.agent.policy_delay, ddpg.agent.target_noise) == (1, 1, 0)
+    ira = configlib.resolve(base.get_config(algorithm="ira"))
+    assert ira.agent.policy_delay == 1 and ira.ira.mu_decay_steps == ira.num_steps
+    c = base.get_config(algorithm="ira")
+    c.agent.policy_delay = 2
+    assert configlib.resolve(c).agent.policy_delay == 2
+
+
+@pytest.mark.parametrize("path,value,match", [
+    ("algorithm", "sac", "set --config.algorithm to one of td3"),
+    ("env.domain", "cheeta", "set --config.env.domain"),
+    ("env.task", "fly", "set --config.env.task"),
+    ("ira.k", 1, "ira.k must be >= 2"),
+    ("ira.k", 5000, "raise --config.ira.buffer_size"),
+    ("agent.batch_size", 0, "agent.batch_size must be positive"),
+    ("ira.buffer_size", -1, "must be positive"),
+    ("agent.replay_size", 0, "must be positive"),
+    ("ira.metric", "cosine", "ira.metric must be one of linf, l1, l2"),
+    ("start_steps", 10**9, "lower --config.start_steps"),
+    ("agent.tau", 2.0, "agent.tau must be in"),
+])
+def test_bad_values_get_one_line_messages(path, value, match):
+    c = tiny_config("ira")
+    *parents, leaf = path.split(".")
+    node = c
+    for p in parents:
+        node = node[p]
+    node[leaf] = value
+    with pytest.raises(ConfigError, match=match) as e:
+        configlib.resolve(c)
+    assert "\n" not in str(e.value)
+
+
+def test_differing_keys_ignores_budget():
+    a = base.get_config().to_dict()
+    b = base.get_config().to_dict()
+    b["num_steps"] = 5
+    assert configlib.differing_keys(a, b) == []
+    b["ira"]["k"] = 3
+    b["agent"]["hidden"] = (64, 64)
+    assert configlib.differing_keys(a, b) == ["agent.hidden", "ira.k"]
+
+
+def test_every_config_field_is_read_by_the_code(tmp_path):
+    """Acme's TD3 had config fields its builder never passed on; this catches that here.
+
+    Fields are recorded only while the real pieces (sinks, trainer, agent, loop) run on
+    an already-validated config, so validation reading a field does not count.
+    """
+    from ira import sinks
+    from ira.loop import Trainer
+
+    seen: set[str] = set()
+    for algorithm in ("td3", "peer", "ira"):
+        cfg = configlib.resolve(tiny_config(algorithm, num_steps=150, eval_every=150))
+        rec = configlib.AccessRecorder(cfg, seen=seen)
+        workdir = tmp_path / algorithm
+        workdir.mkdir()
+        logger, hooks = sinks.build(rec, str(workdir), seed=0)
+        trainer = Trainer(rec, str(workdir), 0, "cpu", logger, hooks)
+        trainer.run()
+        trainer.close()
+        logger.close()
+    missing = sorted(set(configlib.leaf_paths(base.get_config())) - seen)
+    assert not missing, f"config fields never read: {missing}"

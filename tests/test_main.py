@@ -1,0 +1,95 @@
+"""The real binary, end to end, on a tiny budget; and its answers to bad input."""
+
+import json
+import os
+
+import pytest
+import torch
+
+from .helpers import flag_overrides, run_binary
+
+
+@pytest.fixture(scope="module")
+def td3_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("run") / "td3"
+    proc = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",
+                       "--seed=1", *flag_overrides(num_steps=400)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return workdir, proc
+
+
+def read_jsonl(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_run_directory_contents(td3_run):
+    workdir, proc = td3_run
+    for name in ("config.json", "meta.json", "metrics.jsonl", "evals.jsonl", "summary.json",
+                 "checkpoint.pt"):
+        assert (workdir / name).exists(), name
+    config = json.loads((workdir / "config.json").read_text())
+    assert config["algorithm"] == "td3" and config["agent"]["policy_delay"] == 2
+    meta = json.loads((workdir / "meta.json").read_text())
+    assert meta["seed"] == 1 and "torch" in meta["packages"] and meta["commit"]
+    evals = read_jsonl(workdir / "evals.jsonl")
+    assert [e["step"] for e in evals] == [100, 200, 300, 400]
+    assert all(e["frame"] == 2 * e["step"] for e in evals)
+    assert all(isinstance(e["eval/return"], float) for e in evals)
+    metrics = read_jsonl(workdir / "metrics.jsonl")
+    train = [m for m in metrics if "train/critic_loss" in m]
+    assert train and all("train/actor_loss" in m and "update" in m for m in train)
+    episodes = [m for m in metrics if "train/episode_return" in m]
+    assert len(episodes) == 400 // 25
+    summary = json.loads((workdir / "summary.json").read_text())
+    assert summary["step"] == 400 and summary["num_evals"] == 4
+    assert summary["score"] == pytest.approx(sum(e["eval/return"] for e in evals) / 4)
+    state = torch.load(workdir / "checkpoint.pt", weights_only=True)
+    assert state["run"]["step"] == 400 and state["agent"]["num_updates"] == 300
+    assert "eval at step 400" in proc.stderr
+
+
+def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
+    workdir, _ = td3_run
+    more = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",
+                       "--seed=1", *flag_overrides(num_steps=500)])
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert "resuming" in more.stderr and "from step 400" in more.stderr
+    evals = read_jsonl(workdir / "evals.jsonl")
+    assert [e["step"] for e in evals] == [100, 200, 300, 400, 500]
+    bad = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",
+                      "--seed=1", *flag_overrides(num_steps=600), "--config.agent.tau=0.01"])
+    assert bad.returncode == 2
+    assert bad.stderr.strip().splitlines()[-1].startswith("error: ")
+    assert "agent.tau" in bad.stderr and "--fresh" in bad.stderr
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--config=configs/cheetah.py", "--config.env.domain=cheeta"], "set --config.env.domain"),
+    (["--config=configs/cheetah.py:sac"], "set --config.algorithm to one of"),
+    (["--config=configs/cheetah.py", "--config.ira.kk=3"], "kk"),
+    (["--config=configs/cheetah.py", "--config.ira.k=three"], "ira.k"),
+    (["--config=configs/cheetah.py", "--config.ira.k=1"], "ira.k must be >= 2"),
+    (["--config=configs/cheetah.py", "--workdir=/etc/hostname/run"], "pass a writable --workdir"),
+    (["--config=configs/nope.py"], "nope.py"),
+])
+def test_bad_input_is_one_line_and_nonzero(args, match):
+    proc = run_binary(args, timeout=120)
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and match in lines[0], lines[0]
+    assert proc.stdout == ""
+
+
+def test_fresh_moves_old_files_aside(td3_run, tmp_path):
+    workdir = tmp_path / "again"
+    first = run_binary(["--config=configs/cartpole_balance.py:ddpg", f"--workdir={workdir}",
+                        *flag_overrides(num_steps=200)])
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = run_binary(["--config=configs/cartpole_balance.py:ddpg", f"--workdir={workdir}",
+                        "--fresh", *flag_overrides(num_steps=200)])
+    assert again.returncode == 0, again.stderr[-2000:]
+    moved = [d for d in os.listdir(workdir) if d.startswith("previous-")]
+    assert len(moved) == 1 and (workdir / moved[0] / "evals.jsonl").exists()
+    assert len(read_jsonl(workdir / "evals.jsonl")) == 2
