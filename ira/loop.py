@@ -210,6 +210,7 @@ class Trainer:
                     "eval_env": ckpt.random_state_to_plain(self.eval_env.task_random)},
             "mid_episode": self._obs is not None,
             "logger": json.dumps(self.logger.positions()),
+            "hooks": self.hooks.state_dict() if self.hooks else None,
         }
         ckpt.save(self.workdir, state)
         self._last_checkpoint_step = self.state.step
@@ -236,6 +237,8 @@ class Trainer:
         ckpt.random_state_from_plain(self.env.task_random, rng["env"])
         ckpt.random_state_from_plain(self.eval_env.task_random, rng["eval_env"])
         self.logger.truncate(json.loads(state["logger"]))
+        if self.hooks and state.get("hooks") is not None:
+            self.hooks.load_state_dict(state["hooks"])
         self._obs = None
         self._last_checkpoint_step = self.state.step
 
