@@ -16,7 +16,7 @@ from ira.agent import Agent
 from ira.buffers import ActionBuffer, Batch
 
 from .helpers import tiny_config
-from .test_agent import mlp, reference_from
+from .test_agent import reference_from
 
 OBS, ACT, B, H = 5, 3, 16, 8
 
