@@ -52,11 +52,13 @@ class ReplayBuffer:
         self.capacity = int(capacity)
         self.nbytes = 4 * self.capacity * (2 * obs_dim + act_dim + 2)
         check_fits(self.nbytes, f"the replay buffer ({self.capacity} transitions)")
-        self.obs = torch.empty(self.capacity, obs_dim)
-        self.next_obs = torch.empty(self.capacity, obs_dim)
-        self.action = torch.empty(self.capacity, act_dim)
-        self.reward = torch.empty(self.capacity)
-        self.discount = torch.empty(self.capacity)
+        # zeros, not empty: the pages are committed now, so the peak memory is reached (and a
+        # shortfall shows) at start-up rather than hours into a run.
+        self.obs = torch.zeros(self.capacity, obs_dim)
+        self.next_obs = torch.zeros(self.capacity, obs_dim)
+        self.action = torch.zeros(self.capacity, act_dim)
+        self.reward = torch.zeros(self.capacity)
+        self.discount = torch.zeros(self.capacity)
         self.ptr = 0
         self.size = 0
         self.generator = torch.Generator().manual_seed(seed)

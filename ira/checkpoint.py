@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ira import faults
+
 NAME = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
 
@@ -35,10 +37,12 @@ def exists(workdir: str) -> bool:
 def save(workdir: str, state: dict[str, Any]) -> str:
     final = path_in(workdir)
     tmp = final + f".tmp{os.getpid()}"
+    faults.disk_full_if("disk_full")
     with open(tmp, "wb") as f:
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
+    faults.kill_if("checkpoint_write", truncate=tmp)
     if os.path.exists(final):
         prev = os.path.join(workdir, PREVIOUS)
         if os.path.exists(prev):
@@ -51,6 +55,13 @@ def save(workdir: str, state: dict[str, Any]) -> str:
     finally:
         os.close(dir_fd)
     return final
+
+
+def remove_partial(workdir: str) -> None:
+    """Deletes temporary files left by a write that was killed."""
+    for name in os.listdir(workdir):
+        if name.startswith(NAME + ".tmp"):
+            os.remove(os.path.join(workdir, name))
 
 
 def load(workdir: str) -> dict[str, Any]:

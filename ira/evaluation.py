@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from ira import faults
 from ira.envs import DMCEnv
 from ira.logger import EpisodeRecord
 
@@ -76,6 +77,7 @@ def evaluate(agent, env: DMCEnv, episodes: int, gamma: float, record: int = 1,
                 traj["discount"].append(step.discount)
             total += step.reward
             obs, last, t = step.obs, step.last, t + 1
+        faults.kill_if("eval_episode")
         returns.append(total)
         lengths.append(t)
         if keep:

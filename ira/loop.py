@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ira import checkpoint as ckpt
-from ira import configlib
+from ira import configlib, faults
 from ira.agent import Agent
 from ira.buffers import ActionBuffer, ReplayBuffer
 from ira.envs import DMCEnv
@@ -94,6 +94,7 @@ class Trainer:
                                                                    self.device), want)
                     if metrics is not None:
                         self._log_train(metrics)
+                    faults.kill_if("update")
             if self.state.step % c.eval_every == 0:
                 self.run_evaluation()
             if self._obs is None and self._checkpoint_due():
@@ -112,7 +113,19 @@ class Trainer:
             action = self.rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
         else:
             action = self.agent.act(obs, self.rng)
-        step = self.env.step(action)
+            if not np.all(np.isfinite(action)):
+                raise NonFiniteError(
+                    f"the policy produced a non-finite action at step {self.state.step}: lower "
+                    "the learning rates or the loss weights; the last checkpoint is intact")
+        try:
+            step = self.env.step(action)
+        except Exception as e:  # dm_control raises PhysicsError on a diverged simulation
+            if type(e).__name__ != "PhysicsError":
+                raise
+            raise NonFiniteError(f"the simulation diverged at step {self.state.step} ({e}); "
+                                 "the last checkpoint is intact") from None
+        if faults.hit("obs_nan"):
+            step = dataclasses.replace(step, obs=np.full_like(step.obs, np.nan))
         if not np.all(np.isfinite(step.obs)) or not np.isfinite(step.reward):
             raise NonFiniteError(
                 f"the environment returned a non-finite observation or reward at step "

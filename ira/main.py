@@ -124,6 +124,7 @@ def main(argv: list[str]) -> None:
     trainer = None
     try:
         _check_writable(workdir)
+        ckpt.remove_partial(workdir)
         resume_state = None
         if ckpt.exists(workdir) and not _FRESH.value:
             resume_state = ckpt.load(workdir)

@@ -1,0 +1,78 @@
+"""Exact resume after SIGKILL, crash-safe logs, and determinism (reliability issue)."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import torch
+
+from .helpers import ROOT, flag_overrides, run_binary
+
+ARGS = ["--config=configs/cartpole_balance.py:ira", "--seed=7",
+        *flag_overrides(num_steps=600, eval_every=100, checkpoint_every=100)]
+
+
+def evals(workdir):
+    with open(os.path.join(workdir, "evals.jsonl")) as f:
+        return [(r["step"], r["eval/return"]) for r in map(json.loads, f)]
+
+
+def metric_rows(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    return [{k: v for k, v in r.items() if k not in ("wall", "perf/updates_per_s")}
+            for r in rows]
+
+
+def final_agent(workdir):
+    return torch.load(os.path.join(workdir, "checkpoint.pt"), weights_only=True)["agent"]
+
+
+def test_killed_and_resumed_run_is_bit_identical(tmp_path):
+    ref, killed = str(tmp_path / "ref"), str(tmp_path / "killed")
+    done = run_binary([*ARGS, f"--workdir={ref}"])
+    assert done.returncode == 0, done.stderr[-2000:]
+
+    # 1: killed in the middle of the second evaluation (its first episode).
+    p = run_binary([*ARGS, f"--workdir={killed}"], env={"IRA_FAULT": "eval_episode:3"})
+    assert p.returncode == -signal.SIGKILL
+    # 2: killed while writing its second checkpoint (the file is left half written).
+    p = run_binary([*ARGS, f"--workdir={killed}"], env={"IRA_FAULT": "checkpoint_write:2"})
+    assert p.returncode == -signal.SIGKILL and "resuming" in p.stderr
+    assert any(n.startswith("checkpoint.pt.tmp") for n in os.listdir(killed))
+    # 3: killed from outside at a random moment once it has made progress.
+    proc = subprocess.Popen([sys.executable, "-m", "ira.main", *ARGS, f"--workdir={killed}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    start = os.path.getsize(os.path.join(killed, "metrics.jsonl"))
+    deadline = time.time() + 120
+    while os.path.getsize(os.path.join(killed, "metrics.jsonl")) <= start + 200:
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    time.sleep(random.uniform(0.0, 1.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    # 4: the last resume runs to the end.
+    p = run_binary([*ARGS, f"--workdir={killed}"])
+    assert p.returncode == 0, p.stderr[-2000:]
+
+    a, b = final_agent(ref), final_agent(killed)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        assert torch.equal(a[name], b[name]), name
+    assert evals(ref) == evals(killed)
+    assert [s for s, _ in evals(killed)] == [100, 200, 300, 400, 500, 600]
+    assert metric_rows(ref) == metric_rows(killed)  # no duplicated or missing rows
+    assert not any(n.startswith("checkpoint.pt.tmp") for n in os.listdir(killed))
+
+
+def test_same_seed_same_returns_other_seed_differs(tmp_path):
+    args = ["--config=configs/cartpole_balance.py:td3", *flag_overrides(num_steps=300)]
+    runs = [run_binary([*args, f"--seed={s}", f"--workdir={tmp_path / str(i)}"])
+            for i, s in enumerate((3, 3, 4))]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:]
+    first, again, other = (evals(tmp_path / str(i)) for i in range(3))
+    assert first == again
+    assert first != other
