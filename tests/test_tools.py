@@ -1,0 +1,83 @@
+"""tools/report.py and tools/sweep.py on synthetic run directories."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from .helpers import ROOT
+
+
+def fake_run(root, task, method, seed, returns, wall_per_eval=10.0):
+    d = root / task / method / f"seed{seed}"
+    d.mkdir(parents=True)
+    domain, tsk = task.split("-")
+    (d / "config.json").write_text(json.dumps(
+        {"env": {"domain": domain, "task": tsk}, "algorithm": method.split("-")[0],
+         "score_last_evals": 2}))
+    (d / "meta.json").write_text(json.dumps({"seed": seed}))
+    with open(d / "evals.jsonl", "w") as f:
+        for i, r in enumerate(returns):
+            f.write(json.dumps({"step": 5000 * (i + 1), "frame": 10000 * (i + 1),
+                                "eval/return": r, "eval/q_mean": r / 10,
+                                "eval/mc_return_mean": r / 12,
+                                "wall": wall_per_eval * (i + 1)}) + "\n")
+        f.write('{"step": 99, "fra')  # a torn last line, as a killed run leaves
+    return d
+
+
+def test_report_tables_and_plots(tmp_path):
+    root = tmp_path / "runs"
+    for seed in range(3):
+        fake_run(root, "cheetah-run", "td3", seed, [10, 20, 30 + seed, 40 + seed])
+        fake_run(root, "cheetah-run", "ira", seed, [10, 30, 50, 60 + 2 * seed])
+        fake_run(root, "walker-walk", "td3", seed, [100, 200, 300, 300])
+        fake_run(root, "walker-walk", "ira", seed, [100, 150, 200, 250])
+    out = tmp_path / "report"
+    p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
+                        "--reps", "200"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    table = (out / "table.md").read_text()
+    # cheetah: ira scores (50+60)/2, (50+62)/2, (50+64)/2 -> mean 56, std sqrt(2/3)
+    assert "56.0 +- 0.8 (n=3) **" in table
+    assert "36.0 +- 0.8 (n=3)" in table  # td3: (30+40)/2 .. (32+42)/2
+    # normalised average: ira best on cheetah (100), worst on walker (0) -> 50 each
+    assert "| Avg (normalized) | 50.0 | 50.0 |" in table
+    for name in ("aggregates.png", "curves_cheetah-run.png", "curves_walker-walk.png",
+                 "overestimation.png", "runtime.md", "aggregates.md", "table.csv"):
+        assert (out / name).stat().st_size > 0, name
+    runtime = (out / "runtime.md").read_text()
+    assert "| ira | 0.28 +- 0.00 | 6 |" in runtime  # 40 s per 40k frames -> 1000 s / 1M
+
+
+def test_report_refuses_empty_input(tmp_path):
+    p = subprocess.run([sys.executable, "tools/report.py", str(tmp_path), "--out",
+                        str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode != 0 and "no runs" in p.stderr
+
+
+def test_sweep_skips_finished_runs(tmp_path):
+    root = tmp_path / "sweep"
+    args = [sys.executable, "tools/sweep.py", f"--root={root}", "--tasks=cheetah,walker",
+            "--algorithms=td3,ira", "--seeds=0,1", "--num_steps=1000", "--dry_run",
+            "--variant=:", "--variant=k5:ira.k=5"]
+    p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines()[0] == "16 runs, 0 finished, 16 to run"
+    assert "--config.ira.k=5" in p.stdout and "walker-walk/ira-k5/seed1" in p.stdout
+    done = root / "cheetah-run" / "td3" / "seed0"
+    done.mkdir(parents=True)
+    (done / "summary.json").write_text(json.dumps({"step": 1000}))
+    p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.stdout.splitlines()[0] == "16 runs, 1 finished, 15 to run"
+    assert f"--workdir={done} " not in p.stdout
+
+
+@pytest.mark.parametrize("bad", ["--tasks=cheeta"])
+def test_sweep_rejects_unknown_task(tmp_path, bad):
+    p = subprocess.run([sys.executable, "tools/sweep.py", f"--root={tmp_path}", bad,
+                        "--dry_run"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0 and "unknown task" in p.stderr
+    assert not os.listdir(tmp_path)

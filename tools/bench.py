@@ -1,0 +1,197 @@
+r"""Update-step timings against their arithmetic floors (and the retrieval table).
+
+  python tools/bench.py --out bench/update.json            # updates only (~3 min)
+  python tools/bench.py --out bench/update.json --retrieval  # plus tools/bench_retrieval.py
+
+For each update kind (TD3 with d=2, TD3 with d=1, IRA) at the observation/action sizes of
+cheetah (17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))` on random
+data (IRA also adds one action to its explored-action buffer per update, as in training, so
+the retrieval index upkeep is included), counts the update's matmul FLOPs from the layer
+shapes, and divides by the fp32 matmul throughput measured in the same run at the shapes
+the update uses. All kinds are timed in interleaved rounds so that machine noise hits them
+alike; the reported time is the median over rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import ira  # noqa: E402,F401
+from configs import base  # noqa: E402
+from ira import configlib  # noqa: E402
+from ira.agent import Agent  # noqa: E402
+from ira.buffers import ActionBuffer, ReplayBuffer  # noqa: E402
+
+SIZES = {"cheetah": (17, 6), "humanoid": (67, 21)}
+B, H, K, N = 256, 256, 10, 200_000
+
+
+# ---------------------------------------------------------------- FLOP counting
+def mlp_macs(sizes: list[int]) -> int:
+    """Multiply-adds of one row through a dense MLP with layer widths `sizes`."""
+    return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def update_macs(obs: int, act: int, kind: str, k: int = K, batch: int = B,
+                hidden: int = H) -> dict[str, float]:
+    """Matmul multiply-adds of one update, by part (backward = 2x forward, minus the input
+    gradient of a first layer whose input needs none)."""
+    actor = [obs, hidden, hidden, act]
+    critic = [obs + act, hidden, hidden, 1]
+    a_f, c_f = mlp_macs(actor), mlp_macs(critic)
+    a_in_grad = mlp_macs(actor[1:])  # input gradients of layers 2.. (not of the state)
+    c_in_grad = mlp_macs(critic[1:])
+    e = 2  # twin critics
+    parts = {
+        "target (actor' + 2 critics')": batch * (a_f + e * c_f),
+        "critic fwd+bwd (2 critics)": batch * e * (c_f + c_f + c_in_grad),
+        # actor: forward, Q1 forward, Q1 backward to the action (all input gradients), actor
+        # backward (weights + inputs of layers 2..)
+        "actor fwd+bwd (via Q1)": batch * (a_f + c_f + c_f + a_f + a_in_grad),
+    }
+    if kind == "td3_d2":
+        parts["actor fwd+bwd (via Q1)"] /= 2
+    if kind == "ira":
+        parts[f"ranking ({e} critics' x {batch * k} rows)"] = e * batch * k * c_f
+        parts["RDE online pass at (s, pi(s)) fwd+bwd"] = batch * e * (c_f + c_f + c_in_grad)
+    return parts
+
+
+def matmul_gflops(repeats: int = 200) -> float:
+    """fp32 throughput of the update's dominant shape, [256, 256] @ [256, 256] (and the
+    batched [2, 256, 256] of the twin critics), best of a few trials."""
+    a, b = torch.randn(B, H), torch.randn(H, H)
+    a2, b2 = torch.randn(2, B, H), torch.randn(2, H, H)
+    best = 0.0
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(repeats):
+            torch.mm(a, b)
+            torch.bmm(a2, b2)
+        dt = time.perf_counter() - t
+        best = max(best, repeats * 3 * 2 * B * H * H / dt / 1e9)
+    return best
+
+
+# ---------------------------------------------------------------- timing
+def build(kind: str, obs: int, act: int, data: str = "saturated"):
+    algorithm = {"td3_d2": "td3", "td3_d1": "td3", "ira": "ira"}[kind]
+    c = base.get_config(algorithm=algorithm)
+    if kind == "td3_d1":
+        c.agent.policy_delay = 1
+    c.num_steps = 10**7
+    c = configlib.resolve(c)
+    g = torch.Generator().manual_seed(0)
+    replay = ReplayBuffer(50_000, obs, act, seed=0)
+    n = replay.capacity
+    replay.obs.copy_(torch.randn(n, obs, generator=g))
+    replay.next_obs.copy_(torch.randn(n, obs, generator=g))
+    replay.action.copy_(torch.rand(n, act, generator=g) * 2 - 1)
+    replay.reward.copy_(torch.rand(n, generator=g))
+    replay.discount.fill_(1.0)
+    replay.size = n
+    buf = index = None
+    if kind == "ira":
+        from ira.retrieval import KNNIndex
+
+        buf = ActionBuffer(N, act)
+        buf.add(action_data(data, N + 1000, act, g))
+        index = KNNIndex(buf, metric="linf")
+    agent = Agent(c, obs, act, seed=0, action_buffer=buf, index=index)
+    stream = action_data(data, 100_000, act, g) if kind == "ira" else None
+    return agent, replay, buf, stream
+
+
+def action_data(kind: str, n: int, d: int, g: torch.Generator) -> torch.Tensor:
+    """Actions in [-1, 1]: "uniform", or "saturated" (each dimension independently at +-1)
+    plus Gaussian noise 0.1, clipped."""
+    if kind == "uniform":
+        base_ = torch.rand(n, d, generator=g) * 2 - 1
+    else:
+        base_ = torch.randint(0, 2, (n, d), generator=g).float() * 2 - 1
+    return (base_ + 0.1 * torch.randn(n, d, generator=g)).clamp(-1, 1)
+
+
+def time_updates(agent, replay, buf, stream, count: int, offset: int) -> float:
+    t = time.perf_counter()
+    for i in range(count):
+        if buf is not None:
+            buf.add(stream[(offset + i) % stream.shape[0]])
+        agent.update(replay.sample(B))
+    return (time.perf_counter() - t) / count
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="bench/update.json")
+    p.add_argument("--rounds", type=int, default=15)
+    p.add_argument("--updates", type=int, default=40, help="updates per kind per round")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    p.add_argument("--retrieval", action="store_true", help="also run the retrieval table")
+    p.add_argument("--kinds", default="td3_d2,td3_d1,ira")
+    a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    kinds = a.kinds.split(",")
+    setups = {(t, k): build(k, *SIZES[t]) for t in SIZES for k in kinds}
+    for key, (agent, replay, buf, stream) in setups.items():  # warm-up
+        time_updates(agent, replay, buf, stream, 30, 0)
+    times = {key: [] for key in setups}
+    gflops = []
+    for r in range(a.rounds):
+        gflops.append(matmul_gflops(50))
+        for key, (agent, replay, buf, stream) in setups.items():
+            times[key].append(time_updates(agent, replay, buf, stream, a.updates,
+                                           (r + 1) * a.updates))
+    tput = statistics.median(gflops)
+    rows = []
+    for (task, kind), ts in times.items():
+        obs, act = SIZES[task]
+        parts = update_macs(obs, act, kind)
+        flops = 2 * sum(parts.values())
+        floor = flops / (tput * 1e9)
+        med = statistics.median(ts)
+        rows.append({"task": task, "obs": obs, "act": act, "kind": kind,
+                     "ms": 1e3 * med, "ms_p90": 1e3 * sorted(ts)[int(0.9 * (len(ts) - 1))],
+                     "gflop": flops / 1e9, "floor_ms": 1e3 * floor, "x_floor": med / floor,
+                     "parts_gflop": {k: 2 * v / 1e9 for k, v in parts.items()}})
+    by = {(r["task"], r["kind"]): r for r in rows}
+    print(f"fp32 matmul throughput (256x256 @ 256x256, torch threads "
+          f"{torch.get_num_threads()}): {tput:.1f} GFLOP/s (median of {a.rounds} rounds)")
+    print(f"{'task':9} {'update':7} {'ms':>7} {'p90':>7} {'GFLOP':>6} {'floor':>6} {'x floor':>7}")
+    for r in rows:
+        print(f"{r['task']:9} {r['kind']:7} {r['ms']:7.2f} {r['ms_p90']:7.2f} {r['gflop']:6.3f} "
+              f"{r['floor_ms']:6.2f} {r['x_floor']:7.2f}")
+    for task in SIZES:
+        if (task, "ira") in by and (task, "td3_d1") in by:
+            i, t = by[(task, "ira")], by[(task, "td3_d1")]
+            print(f"{task}: IRA / TD3(d=1) time {i['ms'] / t['ms']:.2f}x, FLOPs "
+                  f"{i['gflop'] / t['gflop']:.2f}x; IRA / TD3(d=2) time "
+                  f"{i['ms'] / by[(task, 'td3_d2')]['ms']:.2f}x")
+    result = {"command": " ".join(["python", *sys.argv]), "matmul_gflops": tput,
+              "threads": torch.get_num_threads(), "machine": platform.processor() or
+              platform.machine(), "load": os.getloadavg(), "rows": rows}
+    if a.retrieval:
+        sys.path.insert(0, os.path.join(ROOT, "tools"))
+        import bench_retrieval
+
+        result["retrieval"] = bench_retrieval.run()
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,337 @@
+r"""Tables, aggregates and plots from run directories, in the paper's forms.
+
+  python tools/report.py runs/study --out results/study/report
+
+Finds every run below the given roots (a directory holding config.json and evals.jsonl),
+groups them by task (domain-task) and method (the run directory's parent name, e.g. `td3`,
+`ira`, `ira-k5`), and writes to --out:
+
+- table.md / table.csv: per task, mean +- std over seeds of each run's score (the mean of its
+  last 10 evaluations, the paper's protocol), and the 100-scaled min-max normalised average
+  across the methods shown (the paper's "Avg (normalized)" row);
+- aggregates.md / aggregates.png: rliable's IQM, mean and median with 95% stratified
+  bootstrap confidence intervals over tasks and seeds (returns / 1000, dm_control's scale);
+- curves_<task>.png: evaluation return against simulator frames, mean with a half-std band
+  over seeds (as in the paper), with published results from results/anchors overlaid at
+  matching frames and labelled as other implementations;
+- runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
+- overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
+  and its discounted Monte-Carlo return over training, per method.
+`--frames` cuts every run at a frame budget, so runs of different lengths compare fairly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import json
+import os
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ANCHORS = [os.path.join(ROOT, "results", "anchors", name)
+           for name in ("dmc_published.csv", "td3_informal.csv")]
+
+
+@dataclasses.dataclass
+class Run:
+    path: str
+    task: str
+    method: str
+    seed: int
+    frames: np.ndarray  # [n_evals]
+    returns: np.ndarray  # [n_evals]
+    q_mean: np.ndarray  # [n_evals] (nan where not recorded)
+    mc_return: np.ndarray  # [n_evals]
+    wall: np.ndarray  # [n_evals] seconds since the run started
+    last_evals: int
+
+    def score(self) -> float:
+        return float(np.mean(self.returns[-self.last_evals:]))
+
+
+def _read_jsonl(path: str) -> list[dict]:
+    rows = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line:
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    break  # a torn last line of a killed run
+    return rows
+
+
+def find_runs(roots: list[str], max_frames: int | None = None) -> list[Run]:
+    runs = []
+    for root in roots:
+        if not os.path.isdir(root):
+            raise SystemExit(f"error: {root} is not a directory: pass run directories or their "
+                             "parents")
+        for dirpath, dirnames, filenames in os.walk(root):
+            dirnames[:] = [d for d in dirnames if not d.startswith("previous-")]
+            if "config.json" not in filenames or "evals.jsonl" not in filenames:
+                continue
+            with open(os.path.join(dirpath, "config.json")) as f:
+                config = json.load(f)
+            rows = _read_jsonl(os.path.join(dirpath, "evals.jsonl"))
+            if max_frames is not None:
+                rows = [r for r in rows if r["frame"] <= max_frames]
+            if not rows:
+                continue
+            meta_path = os.path.join(dirpath, "meta.json")
+            seed = json.load(open(meta_path))["seed"] if os.path.exists(meta_path) else 0
+
+            def col(key, rows=rows):
+                return np.array([float(r.get(key, np.nan)) for r in rows])
+
+            runs.append(Run(
+                path=dirpath, task=f"{config['env']['domain']}-{config['env']['task']}",
+                method=os.path.basename(os.path.dirname(dirpath)) or config["algorithm"],
+                seed=seed, frames=col("frame"), returns=col("eval/return"),
+                q_mean=col("eval/q_mean"), mc_return=col("eval/mc_return_mean"),
+                wall=col("wall"), last_evals=config.get("score_last_evals", 10)))
+    if not runs:
+        raise SystemExit(f"error: no runs (config.json + evals.jsonl) under {', '.join(roots)}")
+    return runs
+
+
+def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
+    out: dict[str, dict[str, list[Run]]] = collections.defaultdict(
+        lambda: collections.defaultdict(list))
+    for r in runs:
+        out[r.task][r.method].append(r)
+    return out
+
+
+# ---------------------------------------------------------------- the paper's table
+def score_table(groups) -> tuple[list[str], list[list[str]], dict[str, float]]:
+    methods = sorted({m for t in groups.values() for m in t})
+    rows, normalised = [], collections.defaultdict(list)
+    for task in sorted(groups):
+        means = {m: np.mean([r.score() for r in groups[task][m]]) for m in groups[task]}
+        lo, hi = min(means.values()), max(means.values())
+        row = [task]
+        for m in methods:
+            if m not in groups[task]:
+                row.append("-")
+                continue
+            scores = [r.score() for r in groups[task][m]]
+            best = " **" if means[m] == hi and len(means) > 1 else ""
+            row.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f} (n={len(scores)})"
+                       f"{best}")
+            normalised[m].append(100.0 * (means[m] - lo) / (hi - lo) if hi > lo else 100.0)
+        rows.append(row)
+    avg = {m: float(np.mean(v)) for m, v in normalised.items()}
+    rows.append(["Avg (normalized)"] + [f"{avg[m]:.1f}" if m in avg else "-" for m in methods])
+    return ["task", *methods], rows, avg
+
+
+def markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- rliable
+def aggregates(groups, reps: int = 2000) -> tuple[dict, dict]:
+    """IQM / mean / median over (seeds x tasks) with stratified bootstrap CIs.
+
+    Methods must have runs on the same tasks; seeds are padded by resampling only if a
+    method has unequal seed counts across tasks (rliable needs a full matrix), which is
+    reported in the markdown.
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    tasks = sorted(groups)
+    methods = sorted({m for t in groups.values() for m in t})
+    scores = {}
+    for m in methods:
+        if not all(m in groups[t] for t in tasks):
+            continue
+        n = min(len(groups[t][m]) for t in tasks)
+        scores[m] = np.array([[r.score() / 1000.0 for r in groups[t][m][:n]] for t in tasks]).T
+
+    def agg(x):
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),
+                         metrics.aggregate_median(x)])
+
+    point, ci = rly.get_interval_estimates(scores, agg, reps=reps)
+    return point, ci
+
+
+def plot_aggregates(point, ci, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = ["IQM", "Mean", "Median"]
+    methods = sorted(point)
+    fig, axes = plt.subplots(1, 3, figsize=(10, 0.6 * len(methods) + 1.2), sharey=True)
+    for j, ax in enumerate(axes):
+        for i, m in enumerate(methods):
+            lo, hi = ci[m][0, j], ci[m][1, j]
+            ax.barh(i, hi - lo, left=lo, height=0.6, alpha=0.6)
+            ax.plot([point[m][j]] * 2, [i - 0.3, i + 0.3], color="k")
+        ax.set_title(names[j])
+        ax.set_xlabel("return / 1000")
+        ax.set_yticks(range(len(methods)), methods)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- curves
+def load_anchors(task: str) -> dict[str, list[tuple[float, float]]]:
+    out = collections.defaultdict(list)
+    for path in ANCHORS:
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            for row in csv.DictReader(f):
+                if row["task"] == task:
+                    out[row["alg"]].append((float(row["env_steps"]), float(row["mean"])))
+    return out
+
+
+def mean_curve(runs: list[Run]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std over seeds on the frames every run has: ([T], [T], [T])."""
+    n = min(len(r.frames) for r in runs)
+    frames = runs[0].frames[:n]
+    vals = np.stack([r.returns[:n] for r in runs])
+    return frames, vals.mean(0), vals.std(0)
+
+
+def plot_curves(groups, out: str, anchors: bool = True) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for task in sorted(groups):
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        max_frame = 0.0
+        for m in sorted(groups[task]):
+            frames, mean, std = mean_curve(groups[task][m])
+            max_frame = max(max_frame, frames[-1])
+            ax.plot(frames, mean, label=f"{m} (n={len(groups[task][m])})")
+            ax.fill_between(frames, mean - std / 2, mean + std / 2, alpha=0.25)
+        if anchors:
+            for i, (alg, pts) in enumerate(sorted(load_anchors(task).items())):
+                pts = [(x, y) for x, y in pts if x <= max_frame * 1.05]
+                if pts:
+                    xs, ys = zip(*sorted(pts))
+                    ax.scatter(xs, ys, marker="x", s=25, color=f"C{(i + 3) % 10}",
+                               label=f"{alg} (other impl.)")
+        ax.set_xlabel("simulator frames")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(f"{task}: mean over seeds, band = half a std")
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = os.path.join(out, f"curves_{task}.png")
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_overestimation(groups, out: str) -> str | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in sorted(groups) if any(
+        np.isfinite(r.q_mean).any() for rs in groups[t].values() for r in rs)]
+    if not tasks:
+        return None
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for i, m in enumerate(sorted(groups[task])):
+            rs = groups[task][m]
+            n = min(len(r.frames) for r in rs)
+            frames = rs[0].frames[:n]
+            q = np.nanmean(np.stack([r.q_mean[:n] for r in rs]), 0)
+            g = np.nanmean(np.stack([r.mc_return[:n] for r in rs]), 0)
+            ax.plot(frames, q, color=f"C{i}", label=f"{m}: predicted Q")
+            ax.plot(frames, g, color=f"C{i}", ls="--", label=f"{m}: MC return")
+        ax.set_title(f"{task}: overestimation (recorded eval episode)")
+        ax.set_xlabel("simulator frames")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = os.path.join(out, "overestimation.png")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def runtime_table(groups) -> tuple[list[str], list[list[str]]]:
+    per = collections.defaultdict(list)
+    for task in groups:
+        for m, rs in groups[task].items():
+            for r in rs:
+                if r.frames[-1] > 0 and np.isfinite(r.wall[-1]):
+                    per[m].append(r.wall[-1] / r.frames[-1] * 1e6 / 3600.0)
+    rows = [[m, f"{np.mean(v):.2f} +- {np.std(v):.2f}", str(len(v))] for m, v in sorted(
+        per.items())]
+    return ["method", "hours per 1M simulator frames", "runs"], rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("roots", nargs="+", help="run directories or their parents")
+    p.add_argument("--out", required=True, help="folder for the tables and plots")
+    p.add_argument("--frames", type=int, default=None,
+                   help="ignore evaluations after this many simulator frames")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--no_anchors", action="store_true")
+    a = p.parse_args()
+    runs = find_runs(a.roots, a.frames)
+    groups = group(runs)
+    os.makedirs(a.out, exist_ok=True)
+
+    header, rows, _ = score_table(groups)
+    table = markdown(header, rows)
+    with open(os.path.join(a.out, "table.md"), "w") as f:
+        f.write("Score: mean of each run's last 10 evaluations; mean +- std over seeds; "
+                "** marks the best mean per task.\n\n" + table)
+    with open(os.path.join(a.out, "table.csv"), "w", newline="") as f:
+        csv.writer(f).writerows([header, *rows])
+    print(table)
+
+    point, ci = aggregates(groups, a.reps)
+    if point:
+        lines = ["| method | IQM | mean | median |", "|---|---|---|---|"]
+        for m in sorted(point):
+            cells = [f"{point[m][j]:.3f} [{ci[m][0, j]:.3f}, {ci[m][1, j]:.3f}]"
+                     for j in range(3)]
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        text = ("rliable aggregates of score / 1000 over tasks x seeds, 95% stratified "
+                f"bootstrap CIs ({a.reps} resamples).\n\n" + "\n".join(lines) + "\n")
+        with open(os.path.join(a.out, "aggregates.md"), "w") as f:
+            f.write(text)
+        plot_aggregates(point, ci, os.path.join(a.out, "aggregates.png"))
+        print(text)
+    plot_curves(groups, a.out, anchors=not a.no_anchors)
+    plot_overestimation(groups, a.out)
+    rh, rr = runtime_table(groups)
+    rt = markdown(rh, rr)
+    with open(os.path.join(a.out, "runtime.md"), "w") as f:
+        f.write("Wall time of the runs as they ran (see the study's notes for how many ran "
+                "at once).\n\n" + rt)
+    print(rt)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
