@@ -145,7 +145,7 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     kinds = a.kinds.split(",")
     setups = {(t, k): build(k, *SIZES[t]) for t in SIZES for k in kinds}
-    for key, (agent, replay, buf, stream) in setups.items():  # warm-up
+    for agent, replay, buf, stream in setups.values():  # warm-up
         time_updates(agent, replay, buf, stream, 30, 0)
     times = {key: [] for key in setups}
     gflops = []
