@@ -78,5 +78,35 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.logging = config_dict.ConfigDict()
     c.logging.progress = True  # tqdm progress bar on stderr
     c.logging.console_every = 10_000  # a one-line summary every this many steps (0: never)
+    # Evaluation episodes per evaluation kept in full (per-step arrays) for the sinks below;
+    # the first one also gives eval/q_mean, eval/mc_return_mean and eval/overestimation.
+    c.logging.record_episodes = 1
+    # Rerun: <workdir>/recording-<segment>.rrd, a new segment after every checkpoint, all
+    # sharing one recording id (open them together: `rerun <workdir>/recording-*.rrd`).
+    c.logging.rerun = config_dict.ConfigDict()
+    c.logging.rerun.enabled = True
+    # MCAP: one file per recorded evaluation episode, <workdir>/mcap/eval-<step>-<index>.mcap.
+    c.logging.mcap = config_dict.ConfigDict()
+    c.logging.mcap.enabled = True
+    c.logging.mcap.chunk_size = 65_536  # bytes; a truncated file loses at most one chunk
+    c.logging.mcap.compression = "zstd"  # zstd | lz4 | none
+    # The 3D scene in Rerun: the model's geoms once, then per-step body poses (cheap).
+    c.logging.scene = config_dict.ConfigDict()
+    c.logging.scene.enabled = True
+    # Off-screen rendering of the recorded evaluation episodes (~20-100 ms a frame on CPU).
+    c.logging.render = config_dict.ConfigDict()
+    c.logging.render.enabled = True
+    c.logging.render.every_evals = 2  # render at evaluations 0, n, 2n, ... of the run
+    c.logging.render.stride = 2  # a frame every this many policy steps
+    c.logging.render.max_frames = 60  # clip length: the first this many frames
+    c.logging.render.height = 240  # at most 480
+    c.logging.render.width = 320  # at most 640
+    c.logging.render.camera = 0  # MuJoCo camera id; -1: the free camera
+    c.logging.render.jpeg_quality = 80
+    # Retrieval probes (Rerun): fixed states drawn once from the replay buffer; at each
+    # probed evaluation, pi(s), its k neighbours, their distances and target-Q, a_opt/a_sub.
+    c.logging.probes = config_dict.ConfigDict()
+    c.logging.probes.num = 4  # 0: off
+    c.logging.probes.every_evals = 1
 
     return c

@@ -1,0 +1,220 @@
+r"""Inspects the MCAP evaluation recordings of a run (`<workdir>/mcap/eval-<step>-<i>.mcap`).
+
+  python tools/replay_mcap.py list runs/cheetah-run/ira/seed0          # every episode
+  python tools/replay_mcap.py show RUN --episode=50000 --start=0 --end=20   # per-step table
+  python tools/replay_mcap.py export RUN --episode=50000 --out=clip.gif     # or clip.mp4
+  python tools/replay_mcap.py rerun RUN --episode=50000 --out=ep.rrd        # for the viewer
+
+PATH is a run directory, its mcap/ directory, or one .mcap file. --episode picks a file of
+a directory by evaluation step (STEP or STEP:INDEX; default: the last one). A file cut
+short by a killed run is read up to its last complete chunk, and the tool says what was
+lost. A missing, empty or non-MCAP file is a one-line error with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+import numpy as np  # noqa: E402
+
+from ira.sinks import mcap_sink  # noqa: E402
+from ira.sinks.mcap_sink import EpisodeFile, NotMcapError  # noqa: E402
+
+
+class ToolError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+def files_of(path: str) -> list[str]:
+    """The episode files that PATH names (a file, a run directory or its mcap/ directory)."""
+    if not os.path.exists(path):
+        raise ToolError(f"{path}: no such file or directory")
+    if os.path.isfile(path):
+        return [path]
+    directory = os.path.join(path, "mcap") if os.path.isdir(os.path.join(path, "mcap")) \
+        else path
+    found = mcap_sink.episode_files(directory)
+    if not found:
+        raise ToolError(f"{path}: no eval-<step>-<index>.mcap files in {directory}")
+    return found
+
+
+def pick(path: str, episode: str | None) -> str:
+    found = files_of(path)
+    if episode is None or len(found) == 1 and os.path.isfile(path):
+        return found[-1]
+    step, _, index = episode.partition(":")
+    try:
+        name = mcap_sink.file_name(int(step), int(index or 0))
+    except ValueError:
+        raise ToolError(f"--episode={episode!r}: expected STEP or STEP:INDEX, e.g. "
+                        "--episode=50000") from None
+    for f in found:
+        if os.path.basename(f) == name:
+            return f
+    steps = ", ".join(os.path.basename(f)[5:-5] for f in found[-8:])
+    raise ToolError(f"no episode {episode} under {path} (the last ones: {steps})")
+
+
+def read(path: str) -> EpisodeFile:
+    ep = mcap_sink.read_file(path)
+    if ep.truncated:
+        print(f"warning: {path} was {ep.truncated}: recovered {ep.length} of "
+              f"{ep.expected_length if ep.expected_length is not None else '?'} steps in "
+              f"{ep.chunks} complete chunk(s); {ep.lost()}", file=sys.stderr)
+    return ep
+
+
+# ---------------------------------------------------------------------- commands
+
+
+def cmd_list(args) -> None:
+    files = files_of(args.path)
+    first = True
+    for path in files:
+        ep = read(path)
+        if first and ep.run:
+            cfg = ep.run.get("config", "")
+            print(f"run: {ep.run.get('workdir', '?')}  seed {ep.run.get('seed', '?')}  commit "
+                  f"{ep.run.get('commit', '?')}  ({len(cfg)} bytes of config)")
+            print(f"{'file':<26} {'step':>9} {'i':>2} {'return':>9} {'length':>6} "
+                  f"{'frames':>6} {'time range (s)':>16}  channels")
+            first = False
+        tr = ep.time_range()
+        times = f"{tr[0] / 1e9:7.3f}-{tr[1] / 1e9:7.3f}" if tr else "-"
+        chans = ", ".join(f"{t} {len(m)}" for t, m in ep.messages.items())
+        expected = ep.expected_length if ep.expected_length is not None else "?"
+        length = str(ep.length) + ("" if not ep.truncated else f"/{expected}")
+        print(f"{os.path.basename(path):<26} {ep.episode.get('step', '?'):>9} "
+              f"{ep.episode.get('index', '?'):>2} {ep.total_return:9.2f} {length:>6} "
+              f"{len(ep.messages.get('/camera', [])):>6} {times:>16}  {chans}"
+              + ("  [TRUNCATED]" if ep.truncated else ""))
+
+
+def _vec(values, width: int = 4) -> str:
+    v = np.asarray(values, np.float64)
+    shown = " ".join(f"{x:+.2f}" for x in v[:width])
+    return f"[{shown}{' ...' if len(v) > width else ''}]"
+
+
+def cmd_show(args) -> None:
+    path = pick(args.path, args.episode)
+    ep = read(path)
+    by_topic = {t: {seq: m for _, seq, m in msgs} for t, msgs in ep.messages.items()}
+    end = ep.length if args.end is None else min(args.end, ep.length)
+    print(f"{os.path.basename(path)}: step {ep.episode.get('step')}, episode "
+          f"{ep.episode.get('index')}, {ep.length} steps, return {ep.total_return:.2f}")
+    print(f"{'t':>4} {'|obs|':>7} {'obs':<30} {'action':<30} {'reward':>7} {'min_q':>8} "
+          f"{'q':<18} neighbours")
+    for t in range(args.start, end):
+        obs = np.asarray(by_topic["/obs"][t]["obs"])
+        action = by_topic["/action"][t]["action"]
+        r = by_topic["/reward"][t]
+        q = by_topic["/q"][t]
+        nb = by_topic.get("/neighbours", {}).get(t)
+        text = "-"
+        if nb is not None:
+            text = f"k={len(nb['distances'])} d0={nb['distances'][0]:.3f}"
+            if "opt" in nb:
+                o, s = nb["opt"], nb["sub"]
+                text += (f" opt={o} (d={nb['distances'][o]:.3f}, Q'={nb['target_q'][o]:.2f})"
+                         f" sub={s} (Q'={nb['target_q'][s]:.2f})")
+        print(f"{t:>4} {np.linalg.norm(obs):7.3f} {_vec(obs):<30} {_vec(action):<30} "
+              f"{r['reward']:7.3f} {q['min_q']:8.3f} {_vec(q['q'], 2):<18} {text}")
+
+
+def frames_of(ep: EpisodeFile) -> tuple[list[np.ndarray], float]:
+    """Decoded camera frames [H, W, 3] uint8 and their rate (frames per simulated second)."""
+    _, record = mcap_sink.to_record(ep)
+    if not record.images:
+        raise ToolError(f"{ep.path} has no camera frames (rendering was off or not due at "
+                        "that evaluation: see logging.render.every_evals)")
+    times = [t for t, _, _ in ep.messages["/camera"]]
+    fps = 1e9 / float(np.median(np.diff(times))) if len(times) > 1 else 10.0
+    return [img for _, img in record.images], fps
+
+
+def cmd_export(args) -> None:
+    path = pick(args.path, args.episode)
+    frames, fps = frames_of(read(path))
+    fps = args.fps or fps
+    ext = os.path.splitext(args.out)[1].lower()
+    if ext == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(args.out, save_all=True, append_images=images[1:],
+                       duration=max(20, round(1000 / fps)), loop=0)
+    elif ext == ".mp4":
+        import imageio.v2 as imageio
+
+        with imageio.get_writer(args.out, fps=fps, codec="libx264", quality=7,
+                                macro_block_size=8) as w:
+            for f in frames:
+                w.append_data(f)
+    else:
+        raise ToolError(f"--out={args.out}: give a .gif or .mp4 file name")
+    print(f"wrote {len(frames)} frames at {fps:.1f} fps to {args.out}")
+
+
+def cmd_rerun(args) -> None:
+    from ira.sinks.rerun_sink import RerunSink
+
+    path = pick(args.path, args.episode)
+    ep = read(path)
+    clock, record = mcap_sink.to_record(ep)
+    sink = RerunSink(os.path.dirname(os.path.abspath(args.out)), "ira_replay", 90, 0,
+                     properties={"source": os.path.abspath(path)}, single_file=args.out)
+    sink.episode(clock, record)
+    sink.close()
+    print(f"wrote {record.length} steps and {len(record.images)} frames of "
+          f"{os.path.basename(path)} to {args.out} (open with: rerun {args.out})")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip(),
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def add(name: str, help_: str, fn):
+        s = sub.add_parser(name, help=help_, description=help_)
+        s.add_argument("path", help="run directory, its mcap/ directory, or one .mcap file")
+        s.set_defaults(fn=fn)
+        if name != "list":
+            s.add_argument("--episode", help="STEP or STEP:INDEX (default: the last episode)")
+        return s
+
+    add("list", "list the episodes: return, length, frames, channels, time range", cmd_list)
+    s = add("show", "print a per-step table of one episode", cmd_show)
+    s.add_argument("--start", type=int, default=0, help="first step (default 0)")
+    s.add_argument("--end", type=int, default=None, help="one past the last step")
+    s = add("export", "write an episode's camera frames to a GIF or MP4", cmd_export)
+    s.add_argument("--out", required=True, help="output file, .gif or .mp4")
+    s.add_argument("--fps", type=float, default=None,
+                   help="frame rate (default: real time, from the frames' sim timestamps)")
+    s = add("rerun", "re-log one episode into an .rrd for the Rerun viewer", cmd_rerun)
+    s.add_argument("--out", required=True, help="output .rrd file")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (ToolError, NotMcapError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # e.g. piped into `head`
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
