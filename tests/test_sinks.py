@@ -411,3 +411,27 @@ def test_render_cadence():
     sched = FrameSchedule(s.render)
     assert [t for t in range(30) if sched.step_due(t)] == [0, 3, 6, 9]
     assert [e for e in range(5) if sched.evaluation_due(e)] == [0, 2, 4]
+
+
+def test_rendering_and_poses_leave_the_episode_unchanged():
+    """Recording must not change what it records: the same episode with and without."""
+    from ira.envs import DMCEnv
+    from ira.sinks.render import FrameSchedule
+
+    s = settings.read(tiny_config("ira"))
+    if rendering_unavailable():
+        pytest.skip(f"rendering is unavailable here: {rendering_unavailable()}")
+    actions = np.random.default_rng(0).uniform(-1, 1, (12, 1)).astype(np.float32)
+    runs = []
+    for record in (True, False):
+        env = DMCEnv("cartpole", "balance", 3, 2)
+        render = FrameSchedule(s.render).render_fn()
+        obs = [env.reset()]
+        for t, a in enumerate(actions):
+            if record:
+                assert render(env, t) is not None or t % 2
+                env.physics.data.xpos.copy()
+            obs.append(env.step(a).obs)
+        env.close()
+        runs.append(np.array(obs))
+    np.testing.assert_array_equal(runs[0], runs[1])

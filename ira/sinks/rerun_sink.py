@@ -162,6 +162,7 @@ class RerunSink(Sink):
 
     def position(self) -> dict[str, Any]:
         """Closes the open segment: what follows goes to the next one."""
+        self._send_pending()  # rows logged before the checkpoint belong to this segment
         if self.rec is not None:
             self.close()
             self.segment += 1
