@@ -96,7 +96,8 @@ def test_truncated_file_recovers_complete_chunks(run, capsys, tmp_path):
     recovered = int(out.strip().splitlines()[2].split()[4].split("/")[0])
     assert 0 <= recovered < EPISODE
     status, out, _ = tool(capsys, "show", cut)
-    assert status == 0 and len(out.strip().splitlines()) == 2 + recovered
+    rows = out.strip().splitlines()[2:]  # the steps complete on every topic
+    assert status == 0 and len(rows) in (recovered, recovered - 1)
 
 
 def test_bad_files_are_one_line_errors(tmp_path, capsys):

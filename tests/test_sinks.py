@@ -55,11 +55,19 @@ def rendering_unavailable() -> str | None:
     return None
 
 
-def run_tiny(workdir: str, **overrides):
+def run_config(render: bool):
+    """The tiny run's config, every recording sink on (whatever the shared tiny defaults)."""
+    return configlib.resolve(tiny_config("ira", **RUN, **{
+        "logging.render.enabled": render, "logging.rerun.enabled": True,
+        "logging.mcap.enabled": True, "logging.scene.enabled": True,
+        "logging.probes.num": 4, "logging.render.every_evals": 2}))
+
+
+def run_tiny(workdir: str, render: bool):
     """Trains the tiny run in-process with a Capture sink; returns (capture, trainer)."""
     from ira.loop import Trainer
 
-    cfg = configlib.resolve(tiny_config("ira", **{**RUN, **overrides}))
+    cfg = run_config(render)
     logger, hooks = sinks.build(cfg, workdir, seed=0)
     capture = Capture()
     logger.sinks.append(capture)
@@ -77,8 +85,7 @@ def tiny_run(tmp_path_factory):
         reason = rendering_unavailable()
         workdir = str(tmp_path_factory.mktemp("sinks") / "ira")
         os.makedirs(workdir)
-        overrides = {"logging.render.enabled": False} if reason else {}
-        capture, _ = run_tiny(workdir, **overrides)
+        capture, _ = run_tiny(workdir, render=reason is None)
         _CACHE["run"] = (workdir, capture, reason)
     return _CACHE["run"]
 
@@ -226,13 +233,13 @@ def test_resume_from_checkpoint_continues_without_duplicates(run, tmp_path):
     """Resume the tiny run from its first checkpoint, as after a crash past it."""
     from ira.loop import Trainer
 
-    source, _, _ = run
+    source, _, no_render = run
     workdir = str(tmp_path / "resumed")
     shutil.copytree(source, workdir)
     state = torch.load(os.path.join(workdir, "checkpoint.prev.pt"), weights_only=True)
     assert state["run"]["step"] == 100
     before = read_rrd([p for _, p in segments(workdir)])[1]
-    cfg = configlib.resolve(tiny_config("ira", **RUN))
+    cfg = run_config(render=no_render is None)
     logger, hooks = sinks.build(cfg, workdir, seed=0, start_step=100)
     trainer = Trainer(cfg, workdir, 0, "cpu", logger, hooks)
     trainer.load_checkpoint(state)

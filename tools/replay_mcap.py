@@ -107,7 +107,8 @@ def cmd_show(args) -> None:
     path = pick(args.path, args.episode)
     ep = read(path)
     by_topic = {t: {seq: m for _, seq, m in msgs} for t, msgs in ep.messages.items()}
-    end = ep.length if args.end is None else min(args.end, ep.length)
+    n = ep.complete_steps
+    end = n if args.end is None else min(args.end, n)
     print(f"{os.path.basename(path)}: step {ep.episode.get('step')}, episode "
           f"{ep.episode.get('index')}, {ep.length} steps, return {ep.total_return:.2f}")
     print(f"{'t':>4} {'|obs|':>7} {'obs':<30} {'action':<30} {'reward':>7} {'min_q':>8} "

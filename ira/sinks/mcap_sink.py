@@ -200,9 +200,8 @@ class EpisodeFile:
     """What `read_file` recovered from one episode file.
 
     messages: topic -> list of (log_time ns, sequence = step t, decoded JSON dict), in file
-    order; schemas:
-    topic -> schema name; truncated: None for a complete file, else why reading stopped;
-    lost: a human summary of what a truncated file misses (from its `episode` metadata).
+    order; schemas: topic -> schema name; truncated: None for a complete file, else why
+    reading stopped; chunks: complete chunks read.
     """
 
     path: str
@@ -219,6 +218,12 @@ class EpisodeFile:
         return len(self.messages.get("/obs", []))
 
     @property
+    def complete_steps(self) -> int:
+        """Steps 0..n-1 present on every per-step topic (a cut may fall inside a step)."""
+        return min(len(self.messages.get(t, [])) for t in STEP_TOPICS
+                   if t in self.schemas or t != "/neighbours")
+
+    @property
     def expected_length(self) -> int | None:
         return int(self.episode["length"]) if "length" in self.episode else None
 
@@ -232,6 +237,7 @@ class EpisodeFile:
         return (min(times), max(times)) if times else None
 
     def lost(self) -> str | None:
+        """What a truncated file misses, from its `episode` metadata (None if complete)."""
         if self.truncated is None:
             return None
         n = self.expected_length
@@ -306,9 +312,7 @@ def to_record(ep: EpisodeFile) -> tuple[Clock, EpisodeRecord]:
 
     from PIL import Image
 
-    n = ep.length
-    for topic in ("/action", "/reward", "/q"):
-        n = min(n, len(ep.messages.get(topic, [])))
+    n = ep.complete_steps
     msgs = {topic: [m for _, _, m in ep.messages[topic]][:n] for topic in ep.messages}
     rec = EpisodeRecord(
         index=int(ep.episode.get("index", 0)),
