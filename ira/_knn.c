@@ -1,24 +1,25 @@
 /* Exact k-nearest-neighbour search over the explored-action buffer (native kernel).
  *
  * Compiled on first use by ira/retrieval.py (gcc -O3 -march=native -ffp-contract=off) and
- * called through ctypes on tensor data pointers. See the module docstring of
- * ira/retrieval.py for the algorithm and the argument for exactness; in short:
+ * called through ctypes on tensor data pointers; ira/retrieval.py's module docstring gives
+ * the algorithm and the argument for exactness. In short:
  *
- *   For every dimension j the index keeps `nb[j]` sorted boundaries beta[j][0..nb-1] and,
- *   for every boundary i, a bitmap G[j][i] over buffer slots: bit s is set iff
- *   data[s][j] >= beta[j][i]. A point within distance t of query q (any of the three metrics)
- *   has |q_j - a_j| <= t in every dimension, so it lies in the conjunction over j of
- *   "a_j >= lo_j" and "a_j <= hi_j", each of which is contained in one bitmap (or its
- *   complement). ANDing those bitmaps 512 slots at a time yields a superset of the points
- *   within t; each survivor is then checked with the exact float32 distance.
+ *   For every dimension j the index keeps nb[j] sorted boundaries beta[j][0..nb-1] and, for
+ *   every boundary i, a bitmap G[j][i] over buffer slots: bit s is set iff
+ *   data[s][j] >= beta[j][i]. A point at distance < t from query q (any of the three
+ *   metrics) has |fl(q_j - a_j)| < t in every dimension, so a_j lies in an exact float
+ *   interval [lo_j, hi_j]; "a_j >= lo_j" implies one bitmap, "a_j <= hi_j" the complement
+ *   of another. ANDing those bitmaps 512 slots per instruction leaves a superset of the
+ *   points that can still enter the k nearest; each survivor gets its exact distance.
  *
- * Bitmap layout: bits[((chunk * d + j) * nbmax + i) * WORDS + w], chunks of CHUNK slots, so
+ * Bitmap layout: bits[((chunk * d + j) * nbmax + i) * WORDS + w], CHUNK slots per chunk, so
  * one chunk's bitmaps are contiguous and stay in L2 while a block of queries scans them.
  *
  * Floating point: distances are computed exactly as brute_force_knn computes them in torch:
- * diff = q_j - a_j (float32, rounded), then max |diff| (linf), or a sequential float32 sum
- * over j = 0..d-1 of |diff| (l1) or of diff*diff rounded before adding (l2, then sqrtf).
- * -ffp-contract=off forbids fused multiply-adds that would change the rounding.
+ * e_j = fl(q_j - a_j), then max_j |e_j| (linf), or a sequential float32 sum over
+ * j = 0..d-1 of |e_j| (l1) or of fl(e_j * e_j) (l2: the kernel works with this squared
+ * distance; Python takes the square root of the results). -ffp-contract=off forbids fused
+ * multiply-adds, which would change the rounding.
  */
 #include <math.h>
 #include <pthread.h>
@@ -29,17 +30,38 @@
 #include <immintrin.h>
 #endif
 
-#define KNN_ABI 3
-#define CHUNK 4096               /* slots per chunk */
-#define WORDS (CHUNK / 64)       /* uint64 words per bitmap per chunk */
-#define BLOCK_WORDS 8            /* one 512-bit block = 512 slots */
+#define KNN_ABI 5
+#define CHUNK 4096                /* slots per chunk */
+#define WORDS (CHUNK / 64)        /* uint64 words per bitmap per chunk */
+#define BLOCK_WORDS 8             /* one 512-bit block = 512 slots */
 #define BLOCKS (WORDS / BLOCK_WORDS)
-#define MAX_TERM_SEL 0.97f       /* filter terms passing more than this are not worth a load */
+#define MAX_TERM_SEL 0.97f        /* a term passing more than this share is not worth a load */
+
+#define PREFETCH_AHEAD 16         /* candidate rows prefetched ahead of their exact check */
+#define SAMPLE_GROUP 16           /* sample distances are computed 16 points at a time */
 
 enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
 
+enum { ST_CHUNKS, ST_TERMS, ST_CANDIDATES, ST_PUSHES, ST_TERM_BUILDS, ST_FALLBACKS, ST_N };
+
+/* The index, shared with Python (ctypes.Structure KNNIndexStruct); arrays are tensors
+ * owned by the Python object. */
+typedef struct {
+    int64_t capacity;
+    int32_t d, nbmax;
+    const float *bounds; /* [d][nbmax] boundaries, ascending, nb[j] of them used */
+    const int32_t *nb;   /* [d] */
+    const float *sel;    /* [d][nbmax] estimated share of points with a_j >= bounds */
+    uint64_t *bits;      /* [chunks][d][nbmax][WORDS] */
+    uint8_t *codes;      /* [capacity][d] number of boundaries <= the coordinate */
+    int32_t m;           /* sample size (a multiple of SAMPLE_GROUP), 0 = no sample */
+    int64_t sample_n;    /* sample point p is slot (p * sample_n) / m */
+    float *sample;       /* [d][m] the sample points' coordinates, structure of arrays */
+} knn_index;
+
 int knn_abi_version(void) { return KNN_ABI; }
 int knn_chunk_size(void) { return CHUNK; }
+int knn_stats_size(void) { return ST_N; }
 
 /* ------------------------------------------------------------------ small parallel-for */
 
@@ -69,99 +91,135 @@ static void parallel_for(int nthreads, int64_t ntasks, task_fn fn, void *ctx) {
     if (nthreads > 64) nthreads = 64;
     pthread_t tid[64];
     int started = 0;
-    for (int i = 1; i < nthreads; i++) {
+    for (int i = 1; i < nthreads; i++)
         if (pthread_create(&tid[started], NULL, pool_worker, &p) == 0) started++;
-    }
     pool_worker(&p);
     for (int i = 0; i < started; i++) pthread_join(tid[i], NULL);
 }
 
 /* ------------------------------------------------------------------ codes and bitmaps */
 
-/* Number of boundaries <= v (boundaries sorted ascending); NaN gives 0. */
-static inline int code_of(const float *b, int nb, double v) {
-    int lo = 0, hi = nb;
-    while (lo < hi) {
-        int mid = (lo + hi) >> 1;
-        if ((double)b[mid] <= v) lo = mid + 1;
-        else hi = mid;
+/* Number of boundaries <= v (boundaries ascending); NaN gives 0. */
+static inline int code_of(const float *b, int nb, float v) {
+    int base = 0, len = nb;
+    while (len > 0) { /* branch-free lower bound: first index with b[i] > v */
+        int half = len >> 1;
+        int go = b[base + half] <= v;
+        base = go ? base + half + 1 : base;
+        len = go ? len - half - 1 : half;
     }
-    return lo;
+    return base;
 }
 
-typedef struct {
-    const float *data;
-    int64_t n;
-    int d, nbmax;
-    const float *bounds;
-    const int32_t *nb;
-    uint64_t *bits;
-    uint8_t *codes;
-    int64_t nonfinite;
-} build_ctx;
-
-/* Moves slot s of dimension j from its stored code to `code`, flipping G[j][i] bits. */
-static inline void set_code(uint64_t *bits, uint8_t *codes, int d, int nbmax, int64_t s, int j,
-                            int code) {
-    int old = codes[s * d + j];
+/* Moves slot s of dimension j to `code`, flipping its bit in G[j][i] for the i between. */
+static inline void set_code(knn_index *ix, int64_t s, int j, int code) {
+    int d = ix->d, old = ix->codes[s * d + j];
     if (old == code) return;
-    int64_t c = s / CHUNK;
-    uint64_t *w = bits + ((size_t)(c * d + j) * nbmax) * WORDS + (s % CHUNK) / 64;
+    uint64_t *w = ix->bits + ((size_t)((s / CHUNK) * d + j) * ix->nbmax) * WORDS + (s % CHUNK) / 64;
     uint64_t m = 1ull << (s % 64);
     if (code > old)
         for (int i = old; i < code; i++) w[(size_t)i * WORDS] |= m;
     else
         for (int i = code; i < old; i++) w[(size_t)i * WORDS] &= ~m;
-    codes[s * d + j] = (uint8_t)code;
+    ix->codes[s * d + j] = (uint8_t)code;
 }
 
+/* Re-encodes slot s from data; keeps the sample copy current. Returns the number of
+ * non-finite coordinates. */
+static int encode_slot(knn_index *ix, const float *data, int64_t s) {
+    int d = ix->d, bad = 0;
+    for (int j = 0; j < d; j++) {
+        float v = data[s * d + j];
+        bad += !isfinite(v);
+        set_code(ix, s, j, code_of(ix->bounds + (size_t)j * ix->nbmax, ix->nb[j], v));
+    }
+    if (ix->m > 0 && s < ix->sample_n) {
+        int64_t p = (s * ix->m + ix->sample_n - 1) / ix->sample_n; /* ceil(s m / sample_n) */
+        if (p < ix->m && (p * ix->sample_n) / ix->m == s)
+            for (int j = 0; j < d; j++) ix->sample[(size_t)j * ix->m + p] = data[s * d + j];
+    }
+    return bad;
+}
+
+typedef struct {
+    knn_index *ix;
+    const float *data;
+    int64_t n;
+    int64_t nonfinite;
+} build_ctx;
+
+/* Bitmap word: bit u set iff code[u] > i, for 64 codes. */
+static inline uint64_t codes_above(const uint8_t *code, int i) {
+#if defined(__AVX512BW__)
+    return _mm512_cmpgt_epu8_mask(_mm512_loadu_si512((const void *)code), _mm512_set1_epi8((char)i));
+#else
+    uint64_t w = 0;
+    for (int u = 0; u < 64; u++) w |= (uint64_t)(code[u] > i) << u;
+    return w;
+#endif
+}
+
+/* Encodes the slots of chunk c below n: codes first, then every bitmap word of the chunk
+ * directly (64 slots per comparison), which is far cheaper than setting bits one by one. */
 static void build_chunk(void *arg, int64_t c) {
     build_ctx *x = (build_ctx *)arg;
-    int64_t end = (c + 1) * CHUNK < x->n ? (c + 1) * CHUNK : x->n;
-    int64_t bad = 0;
-    for (int64_t s = c * CHUNK; s < end; s++) {
-        for (int j = 0; j < x->d; j++) {
-            float v = x->data[s * x->d + j];
-            if (!isfinite(v)) bad++;
-            set_code(x->bits, x->codes, x->d, x->nbmax, s, j,
-                     code_of(x->bounds + (size_t)j * x->nbmax, x->nb[j], v));
+    knn_index *ix = x->ix;
+    int d = ix->d;
+    int64_t s0 = c * CHUNK, cnt = (c + 1) * CHUNK < x->n ? CHUNK : x->n - s0, bad = 0;
+    float val[CHUNK];
+    int32_t cnt32[CHUNK];
+    uint8_t col[CHUNK];
+    for (int j = 0; j < d; j++) {
+        const float *b = ix->bounds + (size_t)j * ix->nbmax;
+        int nb = ix->nb[j];
+        for (int64_t r = 0; r < cnt; r++) {
+            val[r] = x->data[(s0 + r) * d + j];
+            bad += !isfinite(val[r]);
+            cnt32[r] = 0;
         }
+        for (int i = 0; i < nb; i++) { /* code = number of boundaries <= value (vectorised) */
+            float bi = b[i];
+            for (int64_t r = 0; r < cnt; r++) cnt32[r] += val[r] >= bi;
+        }
+        for (int64_t r = 0; r < cnt; r++) {
+            col[r] = (uint8_t)cnt32[r];
+            ix->codes[(s0 + r) * d + j] = col[r];
+        }
+        memset(col + cnt, 0, CHUNK - cnt);
+        uint64_t *w = ix->bits + ((size_t)(c * d + j) * ix->nbmax) * WORDS;
+        for (int i = 0; i < nb; i++)
+            for (int u = 0; u < WORDS; u++) w[(size_t)i * WORDS + u] = codes_above(col + 64 * u, i);
     }
+    if (ix->m > 0)
+        for (int64_t s = s0; s < s0 + cnt && s < ix->sample_n; s++) {
+            int64_t p = (s * ix->m + ix->sample_n - 1) / ix->sample_n;
+            if (p < ix->m && (p * ix->sample_n) / ix->m == s)
+                for (int j = 0; j < d; j++) ix->sample[(size_t)j * ix->m + p] = x->data[s * d + j];
+        }
     if (bad) __atomic_fetch_add(&x->nonfinite, bad, __ATOMIC_RELAXED);
 }
 
-/* Fills codes/bitmaps for slots 0..n-1 (bits and codes must be zero on entry).
+/* Encodes slots 0..n-1 (the bits of later chunks must be zero) and fills the sample.
  * Returns the number of non-finite coordinates seen. */
-int64_t knn_build(const float *data, int64_t n, int32_t d, const float *bounds,
-                  const int32_t *nb, int32_t nbmax, uint64_t *bits, uint8_t *codes,
-                  int32_t nthreads) {
-    build_ctx x = {data, n, d, nbmax, bounds, nb, bits, codes, 0};
+int64_t knn_build(knn_index *ix, const float *data, int64_t n, int32_t nthreads) {
+    build_ctx x = {ix, data, n, 0};
     parallel_for(nthreads, (n + CHUNK - 1) / CHUNK, build_chunk, &x);
     return x.nonfinite;
 }
 
-/* Re-encodes the m slots start, start+1, ... (mod capacity) after they were overwritten.
- * Returns the number of non-finite coordinates seen. */
-int64_t knn_update(const float *data, int64_t start, int64_t m, int64_t capacity, int32_t d,
-                   const float *bounds, const int32_t *nb, int32_t nbmax, uint64_t *bits,
-                   uint8_t *codes) {
+/* Re-encodes the `count` slots start, start+1, ... (mod capacity) after they were
+ * overwritten. Returns the number of non-finite coordinates seen. */
+int64_t knn_update(knn_index *ix, const float *data, int64_t start, int64_t count) {
     int64_t bad = 0;
-    for (int64_t r = 0; r < m; r++) {
-        int64_t s = (start + r) % capacity;
-        for (int j = 0; j < d; j++) {
-            float v = data[s * d + j];
-            if (!isfinite(v)) bad++;
-            set_code(bits, codes, d, nbmax, s, j,
-                     code_of(bounds + (size_t)j * nbmax, nb[j], v));
-        }
-    }
+    for (int64_t r = 0; r < count; r++) bad += encode_slot(ix, data, (start + r) % ix->capacity);
     return bad;
 }
 
 /* ------------------------------------------------------------------ exact distances */
 
-/* Exact distance of a to q, or +inf as soon as it is certain to be >= bound.
- * The returned value, when finite, is bit-identical to brute_force_knn's. */
+/* Exact distance from q to a, or +inf as soon as it is certain to be >= bound. A finite
+ * result is bit-identical to brute_force_knn's (for l2 the squared distance, which defines
+ * the order; the square root is taken in torch). */
 static inline float exact_dist(const float *q, const float *a, int d, int metric, float bound) {
     if (metric == METRIC_LINF) {
         float r = 0.0f;
@@ -173,99 +231,223 @@ static inline float exact_dist(const float *q, const float *a, int d, int metric
         return r;
     }
     float s = 0.0f;
-    if (metric == METRIC_L1) {
-        for (int j = 0; j < d; j++) {
-            s = s + fabsf(q[j] - a[j]);
-            if (s >= bound) return INFINITY; /* partial sums only grow */
-        }
-        return s;
-    }
-    /* l2: s > bound^2 (1 + 1e-6) implies sqrtf(s) >= bound, with margin for rounding */
-    float sq = (float)((double)bound * (double)bound * (1.0 + 1e-6));
     for (int j = 0; j < d; j++) {
         float e = q[j] - a[j];
-        float e2 = e * e;
-        s = s + e2;
-        if (s > sq) return INFINITY;
+        if (metric == METRIC_L1) {
+            s = s + fabsf(e);
+        } else {
+            float e2 = e * e;
+            s = s + e2;
+        }
+        if (s >= bound) return INFINITY; /* partial sums of non-negative terms only grow */
     }
-    return sqrtf(s);
+    return s;
 }
 
 /* ------------------------------------------------------------------ search */
 
 typedef struct {
+    const knn_index *ix;
     const float *data;
     int64_t n;
-    int d, k, metric, nbmax;
+    int d, k, metric;
     const float *Q;
     int64_t B;
-    const uint64_t *bits;
-    const float *bounds;
-    const int32_t *nb;
-    const float *sel;
-    const float *sample; /* [d][m], structure of arrays */
-    int m;
     int block; /* queries per task */
     float *out_d;
     int64_t *out_s;
-    int64_t failed; /* queries that needed the unpruned fallback (should stay 0) */
+    int64_t *stats; /* optional counters, see ST_* */
+    int64_t status; /* < 0: a task could not allocate its work buffers */
 } search_ctx;
 
+/* Per-query search state. A "side" is one end of a dimension's interval: side 2j is
+ * a_j >= lo_j, side 2j+1 is a_j <= hi_j. */
 typedef struct {
-    float bound;  /* accept a point iff its distance < bound */
-    int count;    /* neighbours found so far (<= k) */
-    int nterms;
-    int dirty;    /* bound tightened since the terms were made */
-    float tfilt;  /* threshold the current terms were made for */
+    const float *q;
+    float *hd;      /* [k] distances of the neighbours found so far, ascending */
+    int64_t *hs;    /* [k] their slots */
+    float bound;    /* accept a point iff its distance < bound */
+    float tfilt;    /* bound the filter terms were made for (>= bound) */
+    float tnext;    /* (about) the largest bound at which some side code would change */
+    int count;      /* neighbours found so far (<= k) */
+    int dirty;      /* bound tightened since the terms were made */
+    int done;       /* no point can enter the list any more */
+    int nterms;     /* filter terms, in the order they are applied */
+    int nfirst;     /* leading terms applied before testing for survivors */
+    int32_t *off;   /* [2d] per term: offset of its bitmap within a chunk */
+    uint64_t *neg;  /* [2d] per term: 0 (a_j >= beta) or ~0 (a_j < beta) */
+    float *tsel;    /* [2d] per term: estimated share of points it passes */
+    int16_t *side;  /* [2d] per term: its side */
+    int16_t *tpos;  /* [2d] per side: its term, or -1 */
+    int16_t *code;  /* [2d] per side: number of boundaries <= lo_j, <= hi_j */
 } qstate;
 
-/* Builds the filter terms of query q for threshold t: offsets of bitmaps within a chunk
- * and XOR masks (0: a_j >= beta, ~0: a_j < beta), most selective first. */
-static int make_terms(const search_ctx *x, const float *q, float t, int32_t *off,
-                      uint64_t *neg) {
-    if (!(t < INFINITY)) return 0;
-    int nt = 0;
-    float tsel[2 * 64];
-    for (int j = 0; j < x->d; j++) {
-        const float *b = x->bounds + (size_t)j * x->nbmax;
-        const float *sl = x->sel + (size_t)j * x->nbmax;
-        double qd = q[j], td = t;
-        double delta = 1e-6 * (fabs(qd) + td) + 1e-30; /* covers float32 rounding */
-        int cl = code_of(b, x->nb[j], qd - td - delta);
-        int ch = code_of(b, x->nb[j], qd + td + delta);
-        size_t base = (size_t)j * x->nbmax;
-        if (cl >= 1 && sl[cl - 1] < MAX_TERM_SEL) { /* a_j >= beta[cl-1] */
-            off[nt] = (int32_t)((base + cl - 1) * WORDS);
-            neg[nt] = 0;
-            tsel[nt++] = sl[cl - 1];
-        }
-        if (ch < x->nb[j] && 1.0f - sl[ch] < MAX_TERM_SEL) { /* a_j < beta[ch] */
-            off[nt] = (int32_t)((base + ch) * WORDS);
-            neg[nt] = ~0ull;
-            tsel[nt++] = 1.0f - sl[ch];
-        }
+/* The next float above / below finite x (nextafterf without the library call). */
+static inline float next_up(float x) {
+    uint32_t u;
+    if (x == 0.0f) return 0x1p-149f;
+    memcpy(&u, &x, sizeof u);
+    u += (u >> 31) ? -1 : 1;
+    memcpy(&x, &u, sizeof u);
+    return x;
+}
+static inline float next_down(float x) { return -next_up(-x); }
+
+/* The smallest float a with fl(q - a) < b (b > 0). fl(r) < b exactly for the reals r below
+ * mid, the midpoint of b and the float under it (passed in, in double), so a is the float
+ * next to q - mid; a check or two in float arithmetic settles rounding and ties. Should
+ * that not converge (exotic magnitudes), a value safely below the answer is returned,
+ * which only makes the filter slightly looser. */
+static inline float lower_end(float q, float b, double mid) {
+    double c = (double)q - mid;
+    float a = (float)c;
+    int i = 0;
+    if (q - a < b) {
+        while (i++ < 4 && q - next_down(a) < b) a = next_down(a);
+    } else {
+        while (i++ < 4 && !(q - a < b)) a = next_up(a);
     }
-    for (int i = 1; i < nt; i++) { /* insertion sort by selectivity */
-        float s = tsel[i];
-        int32_t o = off[i];
-        uint64_t g = neg[i];
-        int p = i;
-        while (p > 0 && tsel[p - 1] > s) {
-            tsel[p] = tsel[p - 1];
-            off[p] = off[p - 1];
-            neg[p] = neg[p - 1];
-            p--;
-        }
-        tsel[p] = s;
-        off[p] = o;
-        neg[p] = g;
-    }
-    return nt;
+    if (i <= 4 || (q - a < b && !(q - next_down(a) < b))) return a;
+    return (float)(c - 1e-6 * (fabs((double)q) + (double)b)) - 0x1p-126f;
 }
 
-/* Inserts (dist, slot) into the sorted top-k list; slots arrive in increasing order, so
- * equal distances keep the smaller slot first. */
-static inline void push(float *hd, int64_t *hs, qstate *st, int k, float dist, int64_t slot) {
+/* Recomputes the side codes for bound t. A point at distance < t has |fl(q_j - a_j)| < t in
+ * every dimension (linf: it is one of the terms of the max; l1: a sum of non-negative terms
+ * is never below one of them, also after rounding; l2: see below), so a_j lies in the
+ * float interval [lower_end(q_j, t), -lower_end(-q_j, t)] (fl(q - a) is monotone in a, and
+ * fl(q - a) > -t iff fl(a - q) < t). As t only shrinks during a search the codes only
+ * move inwards: after the first (binary-search) pass an update is a step or two, and only
+ * where a boundary is near. Returns 0 if no point can have distance < t. */
+static int update_codes(const search_ctx *x, qstate *st, float t, int fresh,
+                        uint64_t *changed) {
+    const knn_index *ix = x->ix;
+    float tn = -INFINITY;
+    if (!(t > 0.0f)) return 0;
+    /* l2 works with squared distances s: fl(e_j^2) <= s < t gives |e_j| < sqrt(t) (1 + 2^-24) */
+    if (x->metric == METRIC_L2) t = next_up((float)sqrt((double)t * (1.0 + 0x1p-20)));
+    double mid = 0.5 * ((double)t + (double)next_down(t));
+    for (int j = 0; j < x->d; j++) {
+        const float *b = ix->bounds + (size_t)j * ix->nbmax;
+        int nb = ix->nb[j];
+        float q = st->q[j];
+        int cl, ch; /* number of boundaries <= lo_j, <= hi_j */
+        if (fresh) {
+            cl = code_of(b, nb, lower_end(q, t, mid));
+            ch = code_of(b, nb, -lower_end(-q, t, mid));
+        } else {
+            /* the exact ends (about q -+ t) are only worked out where the next boundary is
+             * within reach; `slack` exceeds the rounding of these float comparisons */
+            float slack = 0x1p-20f * (fabsf(q) + t) + 0x1p-126f;
+            cl = st->code[2 * j];
+            ch = st->code[2 * j + 1];
+            if (cl < nb && q - b[cl] >= t - slack) {
+                float lo = lower_end(q, t, mid);
+                while (cl < nb && b[cl] <= lo) cl++;
+                if (cl != st->code[2 * j]) changed[(2 * j) >> 6] |= 1ull << ((2 * j) & 63);
+            }
+            if (ch > 0 && b[ch - 1] - q >= t - slack) {
+                float hi = -lower_end(-q, t, mid);
+                while (ch > 0 && b[ch - 1] > hi) ch--;
+                if (ch != st->code[2 * j + 1])
+                    changed[(2 * j + 1) >> 6] |= 1ull << ((2 * j + 1) & 63);
+            }
+        }
+        st->code[2 * j] = (int16_t)cl;
+        st->code[2 * j + 1] = (int16_t)ch;
+        /* the lower code moves once q_j - t passes b[cl], the upper once q_j + t drops
+         * below b[ch-1]: the largest such t is when to look again (approximately) */
+        if (cl < nb) tn = fmaxf(tn, q - b[cl]);
+        if (ch > 0) tn = fmaxf(tn, b[ch - 1] - q);
+    }
+    if (x->metric == METRIC_L2) tn = tn > 0.0f ? tn * tn * (1.0f - 0x1p-18f) : 0.0f;
+    st->tnext = tn;
+    return 1;
+}
+
+/* The term of side s under the current codes; returns 0 if the side filters too little. */
+static inline int side_term(const search_ctx *x, const qstate *st, int s, int32_t *off,
+                            uint64_t *neg, float *sel) {
+    const knn_index *ix = x->ix;
+    int j = s >> 1, c = st->code[s];
+    const float *sl = ix->sel + (size_t)j * ix->nbmax;
+    size_t base = (size_t)j * ix->nbmax;
+    if ((s & 1) == 0) { /* a_j >= lo_j implies a_j >= beta[c-1] */
+        if (c < 1 || sl[c - 1] >= MAX_TERM_SEL) return 0;
+        *off = (int32_t)((base + c - 1) * WORDS), *neg = 0, *sel = sl[c - 1];
+    } else { /* a_j <= hi_j implies a_j < beta[c] */
+        if (c >= ix->nb[j] || 1.0f - sl[c] >= MAX_TERM_SEL) return 0;
+        *off = (int32_t)((base + c) * WORDS), *neg = ~0ull, *sel = 1.0f - sl[c];
+    }
+    return 1;
+}
+
+/* Leading terms to apply to a whole chunk before testing it for survivors: until fewer
+ * than one survivor is expected, treating the terms as independent. Unconditional ANDs
+ * are much cheaper than a test (and a mispredicted branch) after each term. */
+static int leading_terms(const float *tsel, int nt) {
+    float alive = (float)CHUNK;
+    int nf = 0;
+    while (nf < nt && alive >= 1.0f) alive *= tsel[nf++];
+    return nf;
+}
+
+/* (Re)builds the filter of a query for bound t. With fresh = 0 the codes are updated
+ * incrementally; terms whose side moved switch to their new bitmaps in place (a term's
+ * selectivity only falls as t shrinks, so the order stays sensible), and only if a side
+ * became worth a term are all terms re-sorted by selectivity. */
+static void make_terms(const search_ctx *x, qstate *st, float t, int fresh) {
+    int nside = 2 * x->d;
+    st->tfilt = t;
+    if (!(t < INFINITY)) {
+        st->nterms = st->nfirst = 0;
+        for (int sd = 0; sd < nside; sd++) st->tpos[sd] = -1;
+        return;
+    }
+    uint64_t changed[2] = {0, 0};
+    if (!update_codes(x, st, t, fresh, changed)) { /* nothing can beat the current k-th */
+        st->done = 1;
+        return;
+    }
+    int32_t o;
+    uint64_t g;
+    float s;
+    if (!fresh) {
+        if (!(changed[0] | changed[1])) return;
+        int resort = 0;
+        for (int w = 0; w < 2; w++) {
+            for (uint64_t bits = changed[w]; bits; bits &= bits - 1) {
+                int sd = 64 * w + __builtin_ctzll(bits), p = st->tpos[sd];
+                if (p >= 0) resort |= !side_term(x, st, sd, &st->off[p], &st->neg[p], &st->tsel[p]);
+                else resort |= side_term(x, st, sd, &o, &g, &s);
+            }
+        }
+        if (!resort) {
+            st->nfirst = leading_terms(st->tsel, st->nterms);
+            return;
+        }
+    }
+    int nt = 0;
+    for (int sd = 0; sd < nside; sd++) {
+        st->tpos[sd] = -1;
+        if (!side_term(x, st, sd, &o, &g, &s)) continue;
+        int p = nt++; /* insertion sort by selectivity, most selective first */
+        while (p > 0 && st->tsel[p - 1] > s) {
+            st->tsel[p] = st->tsel[p - 1], st->off[p] = st->off[p - 1];
+            st->neg[p] = st->neg[p - 1], st->side[p] = st->side[p - 1];
+            p--;
+        }
+        st->tsel[p] = s, st->off[p] = o, st->neg[p] = g, st->side[p] = (int16_t)sd;
+    }
+    for (int p = 0; p < nt; p++) st->tpos[st->side[p]] = (int16_t)p;
+    st->nterms = nt;
+    st->nfirst = leading_terms(st->tsel, nt);
+}
+
+/* Inserts (dist, slot) into the sorted top-k list. Slots arrive in increasing order, so
+ * among equal distances the earlier (smaller) slot stays first, which is the tie rule. */
+static inline void push(qstate *st, int k, float dist, int64_t slot) {
+    float *hd = st->hd;
+    int64_t *hs = st->hs;
     int p = st->count < k ? st->count : k - 1;
     while (p > 0 && hd[p - 1] > dist) {
         hd[p] = hd[p - 1];
@@ -281,198 +463,283 @@ static inline void push(float *hd, int64_t *hs, qstate *st, int k, float dist, i
     }
 }
 
-static inline void check_word(const search_ctx *x, const float *q, float *hd, int64_t *hs,
-                              qstate *st, uint64_t word, int64_t slot0) {
-    while (word) {
-        int64_t s = slot0 + __builtin_ctzll(word);
-        word &= word - 1;
-        if (s >= x->n) return;
-        float dist = exact_dist(q, x->data + s * x->d, x->d, x->metric, st->bound);
-        if (dist < st->bound) push(hd, hs, st, x->k, dist, s);
-    }
-}
-
-/* Scans chunk c for one query with its current terms. */
-static void scan_chunk(const search_ctx *x, int64_t c, const float *q, float *hd, int64_t *hs,
-                       qstate *st, const int32_t *off, const uint64_t *neg) {
-    const uint64_t *cb = x->bits + (size_t)c * x->d * x->nbmax * WORDS;
-    int64_t slot0 = c * CHUNK;
-    int64_t left = x->n - slot0;
-    int nblk = left >= CHUNK ? BLOCKS : (int)((left + 511) / 512);
-    int nt = st->nterms;
-    for (int blk = 0; blk < nblk; blk++) {
-        const uint64_t *bb = cb + blk * BLOCK_WORDS;
-        uint64_t w[BLOCK_WORDS];
+/* 512-slot blocks of bitmap words. */
 #if defined(__AVX512F__)
-        __m512i acc = _mm512_set1_epi64(-1);
-        int t = 0;
-        for (; t + 1 < nt; t += 2) {
-            __m512i x0 = _mm512_loadu_si512((const void *)(bb + off[t]));
-            __m512i x1 = _mm512_loadu_si512((const void *)(bb + off[t + 1]));
-            acc = _mm512_ternarylogic_epi64(acc, x0, _mm512_set1_epi64((long long)neg[t]), 0x60);
-            acc = _mm512_ternarylogic_epi64(acc, x1, _mm512_set1_epi64((long long)neg[t + 1]),
-                                            0x60);
-            if (!_mm512_test_epi64_mask(acc, acc)) break;
-        }
-        if (t + 1 < nt) continue; /* left the loop early: nothing survived */
-        if (t < nt) {
-            __m512i x0 = _mm512_loadu_si512((const void *)(bb + off[t]));
-            acc = _mm512_ternarylogic_epi64(acc, x0, _mm512_set1_epi64((long long)neg[t]), 0x60);
-        }
-        if (!_mm512_test_epi64_mask(acc, acc)) continue;
-        _mm512_storeu_si512((void *)w, acc);
+typedef __m512i blk_t;
+static inline blk_t blk_ones(void) { return _mm512_set1_epi64(-1); }
+static inline blk_t blk_and(blk_t acc, const uint64_t *p, uint64_t neg) { /* acc & (p ^ neg) */
+    return _mm512_ternarylogic_epi64(acc, _mm512_loadu_si512((const void *)p),
+                                     _mm512_set1_epi64((long long)neg), 0x60);
+}
+static inline blk_t blk_or(blk_t a, blk_t b) { return _mm512_or_si512(a, b); }
+static inline int blk_any(blk_t a) { return _mm512_test_epi64_mask(a, a) != 0; }
+static inline void blk_store(uint64_t *w, blk_t a) { _mm512_storeu_si512((void *)w, a); }
 #else
-        for (int u = 0; u < BLOCK_WORDS; u++) w[u] = ~0ull;
-        for (int t = 0; t < nt; t++) {
-            uint64_t any = 0;
-            for (int u = 0; u < BLOCK_WORDS; u++) {
-                w[u] &= bb[off[t] + u] ^ neg[t];
-                any |= w[u];
-            }
-            if (!any) break;
-        }
+typedef struct { uint64_t w[BLOCK_WORDS]; } blk_t;
+static inline blk_t blk_ones(void) {
+    blk_t a;
+    for (int u = 0; u < BLOCK_WORDS; u++) a.w[u] = ~0ull;
+    return a;
+}
+static inline blk_t blk_and(blk_t acc, const uint64_t *p, uint64_t neg) {
+    for (int u = 0; u < BLOCK_WORDS; u++) acc.w[u] &= p[u] ^ neg;
+    return acc;
+}
+static inline blk_t blk_or(blk_t a, blk_t b) {
+    for (int u = 0; u < BLOCK_WORDS; u++) a.w[u] |= b.w[u];
+    return a;
+}
+static inline int blk_any(blk_t a) {
+    uint64_t any = 0;
+    for (int u = 0; u < BLOCK_WORDS; u++) any |= a.w[u];
+    return any != 0;
+}
+static inline void blk_store(uint64_t *w, blk_t a) { memcpy(w, a.w, sizeof a.w); }
 #endif
-        for (int u = 0; u < BLOCK_WORDS; u++)
-            if (w[u]) check_word(x, q, hd, hs, st, w[u], slot0 + blk * 512 + u * 64);
-    }
+
+static inline int chunk_any(const blk_t *acc) {
+    blk_t o = acc[0];
+    for (int b = 1; b < BLOCKS; b++) o = blk_or(o, acc[b]);
+    return blk_any(o);
 }
 
-/* k-th smallest of v[0..m-1] (v is reordered). */
-static float kth_smallest(float *v, int m, int k) {
-    int lo = 0, hi = m - 1, want = k - 1;
-    while (lo < hi) {
-        float pivot = v[(lo + hi) >> 1];
-        int i = lo, j = hi;
-        while (i <= j) {
-            while (v[i] < pivot) i++;
-            while (v[j] > pivot) j--;
-            if (i <= j) {
-                float tmp = v[i];
-                v[i] = v[j];
-                v[j] = tmp;
-                i++;
-                j--;
+/* Filters chunk c for one query: its terms, each over the whole chunk (term-major, eight
+ * independent accumulators), the leading ones unconditionally, the rest while anything
+ * survives. Writes the surviving slots (relative to the chunk) to cand, prefetches the
+ * first rows, and returns their count. */
+static int filter_chunk(const search_ctx *x, int64_t c, const qstate *st, int32_t *cand,
+                        int64_t *stats) {
+    const knn_index *ix = x->ix;
+    const uint64_t *cb = ix->bits + (size_t)c * x->d * ix->nbmax * WORDS;
+    int64_t slot0 = c * CHUNK;
+    int nt = st->nterms, nfirst = st->nfirst;
+    blk_t acc[BLOCKS];
+    for (int b = 0; b < BLOCKS; b++) acc[b] = blk_ones();
+    int t = 0;
+    for (; t < nfirst; t++) {
+        const uint64_t *bt = cb + st->off[t];
+        uint64_t g = st->neg[t];
+#pragma GCC unroll 8
+        for (int b = 0; b < BLOCKS; b++) acc[b] = blk_and(acc[b], bt + b * BLOCK_WORDS, g);
+    }
+    int any = chunk_any(acc);
+    for (; any && t < nt; t++) {
+        const uint64_t *bt = cb + st->off[t];
+        uint64_t g = st->neg[t];
+#pragma GCC unroll 8
+        for (int b = 0; b < BLOCKS; b++) acc[b] = blk_and(acc[b], bt + b * BLOCK_WORDS, g);
+        any = chunk_any(acc);
+    }
+    stats[ST_CHUNKS]++;
+    stats[ST_TERMS] += t;
+    if (!any) return 0;
+    int nc = 0;
+    for (int b = 0; b < BLOCKS; b++) {
+        if (!blk_any(acc[b])) continue;
+        uint64_t w[BLOCK_WORDS];
+        blk_store(w, acc[b]);
+        for (int u = 0; u < BLOCK_WORDS; u++) {
+            uint64_t word = w[u];
+            int base = b * 512 + u * 64;
+            while (word) {
+                cand[nc++] = base + __builtin_ctzll(word);
+                word &= word - 1;
             }
         }
-        if (want <= j) hi = j;
-        else if (want >= i) lo = i;
-        else return v[want];
     }
-    return v[want];
+    while (nc > 0 && slot0 + cand[nc - 1] >= x->n) nc--; /* past the filled part */
+    const float *rows = x->data + slot0 * x->d;
+    for (int i = 0; i < nc && i < PREFETCH_AHEAD; i++)
+        __builtin_prefetch(rows + (int64_t)cand[i] * x->d);
+    stats[ST_CANDIDATES] += nc;
+    return nc;
 }
 
-/* Upper bound on the k-th neighbour distance of q: the k-th distance within the sample. */
-static float sample_bound(const search_ctx *x, const float *q, float *sd) {
-    int m = x->m, d = x->d;
-    if (m < x->k) return INFINITY;
-    for (int p = 0; p < m; p++) sd[p] = 0.0f;
+/* Exact distances of the candidates of chunk c; the better ones enter the top-k list. */
+static void check_candidates(const search_ctx *x, int64_t c, qstate *st, const int32_t *cand,
+                             int nc, int64_t *stats) {
+    int64_t slot0 = c * CHUNK;
+    const float *rows = x->data + slot0 * x->d;
+    for (int i = 0; i < nc; i++) {
+        if (i + PREFETCH_AHEAD < nc)
+            __builtin_prefetch(rows + (int64_t)cand[i + PREFETCH_AHEAD] * x->d);
+        float dist = exact_dist(st->q, rows + (int64_t)cand[i] * x->d, x->d, x->metric,
+                                st->bound);
+        if (dist < st->bound) {
+            push(st, x->k, dist, slot0 + cand[i]);
+            stats[ST_PUSHES]++;
+        }
+    }
+}
+
+/* Distances from q to sample points p0..p0+15 into acc (structure-of-arrays sample with
+ * row stride m), computed exactly as exact_dist does. Returns the mask of the points
+ * whose distance is < thr, stopping early (mask 0) once all sixteen are known to be
+ * >= thr. */
+static inline unsigned sample_group(const float *q, const float *col, int64_t m, int d,
+                                    int metric, float thr, float *acc) {
+    float lim = thr;
+    unsigned mask = 0;
+#if defined(__AVX512F__)
+    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
+    const __m512 vlim = _mm512_set1_ps(lim);
+    __m512 a = _mm512_setzero_ps();
     for (int j = 0; j < d; j++) {
-        const float *col = x->sample + (size_t)j * m;
-        float qj = q[j];
-        if (x->metric == METRIC_LINF) {
-            for (int p = 0; p < m; p++) {
-                float e = fabsf(qj - col[p]);
-                sd[p] = e > sd[p] ? e : sd[p];
-            }
-        } else if (x->metric == METRIC_L1) {
-            for (int p = 0; p < m; p++) sd[p] = sd[p] + fabsf(qj - col[p]);
-        } else {
-            for (int p = 0; p < m; p++) {
-                float e = qj - col[p];
+        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(col + (size_t)j * m));
+        if (metric == METRIC_LINF) a = _mm512_max_ps(a, _mm512_and_ps(e, absmask));
+        else if (metric == METRIC_L1) a = _mm512_add_ps(a, _mm512_and_ps(e, absmask));
+        else a = _mm512_add_ps(a, _mm512_mul_ps(e, e));
+        if ((j & 3) == 3 && !_mm512_cmp_ps_mask(a, vlim, _CMP_LT_OQ)) return 0;
+    }
+    _mm512_storeu_ps(acc, a);
+    mask = _mm512_cmp_ps_mask(a, _mm512_set1_ps(thr), _CMP_LT_OQ);
+#else
+    for (int u = 0; u < SAMPLE_GROUP; u++) acc[u] = 0.0f;
+    for (int j = 0; j < d; j++) {
+        const float *c = col + (size_t)j * m;
+        for (int u = 0; u < SAMPLE_GROUP; u++) {
+            float e = q[j] - c[u];
+            if (metric == METRIC_LINF) {
+                e = fabsf(e);
+                acc[u] = e > acc[u] ? e : acc[u];
+            } else if (metric == METRIC_L1) {
+                acc[u] = acc[u] + fabsf(e);
+            } else {
                 float e2 = e * e;
-                sd[p] = sd[p] + e2;
+                acc[u] = acc[u] + e2;
             }
         }
+        if ((j & 3) == 3) {
+            int below = 0;
+            for (int u = 0; u < SAMPLE_GROUP; u++) below |= acc[u] < lim;
+            if (!below) return 0;
+        }
     }
-    if (x->metric == METRIC_L2)
-        for (int p = 0; p < m; p++) sd[p] = sqrtf(sd[p]);
-    return kth_smallest(sd, m, x->k);
+    for (int u = 0; u < SAMPLE_GROUP; u++) mask |= (unsigned)(acc[u] < thr) << u;
+#endif
+    return mask;
 }
 
+/* Upper bound on the k-th neighbour distance of q: the k-th smallest distance to the
+ * sample (computed exactly as exact_dist does, so those k sample points pass
+ * `dist <= bound`). Groups of sample points whose distances are all known to be at least
+ * the current k-th are skipped early: they cannot change the k-th. */
+static float sample_bound(const search_ctx *x, const float *q, float *top) {
+    const knn_index *ix = x->ix;
+    int m = ix->m, k = x->k, cnt = 0;
+    if (m < k) return INFINITY;
+    float thr = INFINITY; /* current k-th smallest (inf until k are known) */
+    float acc[SAMPLE_GROUP];
+    for (int p0 = 0; p0 < m; p0 += SAMPLE_GROUP) {
+        unsigned mask = sample_group(q, ix->sample + p0, m, x->d, x->metric, thr, acc);
+        for (; mask; mask &= mask - 1) {
+            float v = acc[__builtin_ctz(mask)];
+            if (cnt == k && v >= thr) continue;
+            int pos = cnt < k ? cnt++ : k - 1;
+            while (pos > 0 && top[pos - 1] > v) {
+                top[pos] = top[pos - 1];
+                pos--;
+            }
+            top[pos] = v;
+            if (cnt == k) thr = top[k - 1];
+        }
+    }
+    return cnt == k ? top[k - 1] : INFINITY;
+}
+
+/* One task: a block of queries scans all chunks, chunk by chunk, so that each chunk's
+ * bitmaps are reused from L2 by the whole block. The exact checks of a query's candidates wait until the next query has been filtered,
+ * so that their rows arrive in the meantime. */
 static void search_task(void *arg, int64_t task) {
     search_ctx *x = (search_ctx *)arg;
+    const knn_index *ix = x->ix;
     int64_t q0 = task * x->block;
     int64_t q1 = q0 + x->block < x->B ? q0 + x->block : x->B;
-    int nq = (int)(q1 - q0), d = x->d, k = x->k;
-    int maxt = 2 * d;
-    qstate *st = (qstate *)malloc(sizeof(qstate) * nq);
-    int32_t *off = (int32_t *)malloc(sizeof(int32_t) * nq * maxt);
-    uint64_t *neg = (uint64_t *)malloc(sizeof(uint64_t) * nq * maxt);
-    float *sd = (float *)malloc(sizeof(float) * (x->m > 0 ? x->m : 1));
-    if (!st || !off || !neg || !sd) {
-        __atomic_fetch_add(&x->failed, -1000000000LL, __ATOMIC_RELAXED);
-        free(st), free(off), free(neg), free(sd);
-        return;
+    int nq = (int)(q1 - q0), d = x->d, k = x->k, nside = 2 * d;
+    int64_t stats[ST_N] = {0};
+    qstate *st = (qstate *)calloc(nq, sizeof(qstate));
+    int32_t *off = (int32_t *)malloc(sizeof(int32_t) * nq * nside);
+    uint64_t *neg = (uint64_t *)malloc(sizeof(uint64_t) * nq * nside);
+    int16_t *side = (int16_t *)malloc(sizeof(int16_t) * nq * nside);
+    int16_t *code = (int16_t *)malloc(sizeof(int16_t) * nq * nside);
+    int16_t *tpos = (int16_t *)malloc(sizeof(int16_t) * nq * nside);
+    float *tsel = (float *)malloc(sizeof(float) * nq * nside);
+    float *top = (float *)malloc(sizeof(float) * k);
+    int32_t *cand = (int32_t *)malloc(sizeof(int32_t) * 2 * CHUNK);
+    if (!st || !off || !neg || !side || !code || !tpos || !tsel || !top || !cand) {
+        __atomic_store_n(&x->status, -1, __ATOMIC_RELAXED);
+        goto done;
     }
     for (int i = 0; i < nq; i++) {
-        const float *q = x->Q + (q0 + i) * d;
-        float t0 = sample_bound(x, q, sd);
-        /* accept dist <= t0: at least k sample points qualify */
-        st[i].bound = t0 < INFINITY ? nextafterf(t0, INFINITY) : INFINITY;
-        st[i].count = 0;
-        st[i].dirty = 0;
-        st[i].tfilt = st[i].bound;
-        st[i].nterms = make_terms(x, q, st[i].bound, off + i * maxt, neg + i * maxt);
+        qstate *s = &st[i];
+        s->q = x->Q + (q0 + i) * d;
+        s->hd = x->out_d + (q0 + i) * k;
+        s->hs = x->out_s + (q0 + i) * k;
+        s->off = off + i * nside, s->neg = neg + i * nside;
+        s->side = side + i * nside, s->code = code + i * nside;
+        s->tpos = tpos + i * nside, s->tsel = tsel + i * nside;
+        float t0 = sample_bound(x, s->q, top);
+        /* accept dist <= t0, which at least k sample points satisfy */
+        s->bound = t0 < INFINITY ? next_up(t0) : INFINITY;
+        make_terms(x, s, s->bound, 1);
+        stats[ST_TERM_BUILDS]++;
     }
     int64_t nchunks = (x->n + CHUNK - 1) / CHUNK;
-    for (int64_t c = 0; c < nchunks; c++) {
-        for (int i = 0; i < nq; i++) {
-            const float *q = x->Q + (q0 + i) * d;
-            if (st[i].dirty) {
-                st[i].dirty = 0;
-                if (st[i].bound < st[i].tfilt) {
-                    st[i].tfilt = st[i].bound;
-                    st[i].nterms = make_terms(x, q, st[i].bound, off + i * maxt, neg + i * maxt);
+    for (int pass = 0; pass < 2; pass++) {
+        for (int64_t c = 0; c < nchunks; c++) {
+            qstate *pend = NULL; /* filtered, awaiting its exact checks */
+            int pend_nc = 0, buf = 0;
+            for (int i = 0; i < nq; i++) {
+                qstate *s = &st[i];
+                if (s->done || (pass == 1 && s->count == k)) continue;
+                if (s->dirty) {
+                    s->dirty = 0;
+                    if (s->bound < s->tfilt && s->bound <= s->tnext * (1.0f + 1e-5f)) {
+                        make_terms(x, s, s->bound, 0);
+                        stats[ST_TERM_BUILDS]++;
+                        if (s->done) continue;
+                    }
                 }
+                int nc = filter_chunk(x, c, s, cand + buf * CHUNK, stats);
+                if (pend) check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, stats);
+                pend = nc > 0 ? s : NULL;
+                pend_nc = nc;
+                if (pend) buf = 1 - buf;
             }
-            scan_chunk(x, c, q, x->out_d + (q0 + i) * k, x->out_s + (q0 + i) * k, &st[i],
-                       off + i * maxt, neg + i * maxt);
+            if (pend) check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, stats);
         }
+        /* Safety net: should a sample bound ever have been too tight (fewer than k found),
+         * those queries rescan without pruning. The argument in retrieval.py rules it out. */
+        int again = 0;
+        for (int i = 0; i < nq; i++) {
+            qstate *s = &st[i];
+            if (s->count == k) continue;
+            again = 1;
+            stats[ST_FALLBACKS]++;
+            s->bound = INFINITY;
+            s->count = s->dirty = s->done = 0;
+            make_terms(x, s, INFINITY, 1);
+        }
+        if (!again) break;
     }
-    /* Safety net: should the sample bound ever have been too tight, rescan unpruned. */
-    for (int i = 0; i < nq; i++) {
-        if (st[i].count == k) continue;
-        __atomic_fetch_add(&x->failed, 1, __ATOMIC_RELAXED);
-        const float *q = x->Q + (q0 + i) * d;
-        st[i].bound = INFINITY;
-        st[i].count = 0;
-        st[i].nterms = 0;
-        for (int64_t c = 0; c < nchunks; c++)
-            scan_chunk(x, c, q, x->out_d + (q0 + i) * k, x->out_s + (q0 + i) * k, &st[i],
-                       off + i * maxt, neg + i * maxt);
-    }
-    free(st), free(off), free(neg), free(sd);
+    if (x->stats)
+        for (int i = 0; i < ST_N; i++) __atomic_fetch_add(&x->stats[i], stats[i], __ATOMIC_RELAXED);
+done:
+    free(st), free(off), free(neg), free(side), free(code), free(tpos), free(tsel), free(top);
+    free(cand);
 }
 
-/* Exact k nearest neighbours of the B queries among slots 0..n-1 (n >= k).
- * out_d [B][k] ascending, out_s [B][k]; ties broken by the smaller slot.
- * Returns the number of queries that needed the unpruned fallback (>= 0), or < 0 on
- * allocation failure. */
-int64_t knn_search(const float *data, int64_t n, int32_t d, const float *Q, int64_t B,
-                   int32_t k, int32_t metric, const uint64_t *bits, const float *bounds,
-                   const int32_t *nb, const float *sel, int32_t nbmax, float *out_d,
-                   int64_t *out_s, int32_t nthreads, int32_t sample_size, int32_t block) {
+/* Exact k nearest neighbours of the B queries Q [B][d] among slots 0..n-1 (n >= k):
+ * out_d [B][k] ascending, out_s [B][k], ties broken by the smaller slot. `stats` (or NULL)
+ * gets ST_N counters added. Returns 0, or -1 if work buffers could not be allocated. */
+int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const float *Q, int64_t B,
+                   int32_t k, int32_t metric, float *out_d, int64_t *out_s, int32_t nthreads,
+                   int32_t block, int64_t *stats) {
     search_ctx x;
     memset(&x, 0, sizeof x);
-    x.data = data, x.n = n, x.d = d, x.k = k, x.metric = metric, x.nbmax = nbmax;
-    x.Q = Q, x.B = B, x.bits = bits, x.bounds = bounds, x.nb = nb, x.sel = sel;
-    x.out_d = out_d, x.out_s = out_s;
-    x.block = block > 0 ? block : 32;
-    /* strided sample of slots for the initial bound; pointless when n is small */
-    int m = sample_size;
-    if (m < k) m = 0;
-    if ((int64_t)m * 4 > n) m = 0;
-    float *sample = NULL;
-    if (m > 0) {
-        sample = (float *)malloc(sizeof(float) * (size_t)m * d);
-        if (!sample) return -1;
-        for (int p = 0; p < m; p++) {
-            int64_t s = ((int64_t)p * n) / m;
-            for (int j = 0; j < d; j++) sample[(size_t)j * m + p] = data[s * d + j];
-        }
-    }
-    x.sample = sample, x.m = m;
+    x.ix = ix, x.data = data, x.n = n, x.d = ix->d, x.k = k, x.metric = metric;
+    x.Q = Q, x.B = B, x.out_d = out_d, x.out_s = out_s, x.stats = stats;
+    x.block = block > 0 ? block : 64;
     parallel_for(nthreads, (B + x.block - 1) / x.block, search_task, &x);
-    free(sample);
-    return x.failed;
+    return x.status;
 }

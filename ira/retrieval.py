@@ -1,0 +1,552 @@
+"""Exact k-nearest-neighbour retrieval from the explored-action buffer (IRA, Eq. 5-6).
+
+Every gradient update IRA needs, for a batch of B query actions pi(s) ([B, d] float32), the
+exact k nearest actions among the n actions of the explored-action buffer (an
+`ira.buffers.ActionBuffer`), under the Chebyshev (L-inf, the paper's), L1 or L2 distance.
+
+Definition (the reference, `brute_force_knn`)
+---------------------------------------------
+All arithmetic is float32, round-to-nearest, one rounding per operation, in this order:
+
+    e_j  = fl(q_j - a_j)                                  j = 0 .. d-1
+    linf = max_j |e_j|                                    (max itself never rounds)
+    l1   = fl(...fl(fl(|e_0| + |e_1|) + |e_2|) ... )      sequential, left to right
+    s    = fl(...fl(fl(e_0 e_0) + fl(e_1 e_1)) ... )      sequential; each square rounded
+    l2   = torch.sqrt(s)                                  order and ties are decided on s
+
+Tie rule: neighbours are ordered by (distance, slot) ascending (by (s, slot) for L2), slot
+being the row of `buffer.data`. The result is thus a pure function of (buffer contents,
+queries, k, metric). For L-inf the float32 distance is reproducible bit for bit by any
+implementation, so results are identical to brute force, ties included. For L1/L2 the sum
+order matters in the last bit; the native kernel uses exactly the order above (compiled
+with -ffp-contract=off: no fused multiply-adds) and also matches brute force bit for bit,
+but other engines (cdist, a GPU kernel) agree only up to ties within a few ulps. L2 ranks
+by s because square roots are not correctly rounded everywhere (torch's float32 sqrt on the
+CPU can differ from IEEE's by an ulp), while s is.
+
+The native engine (CPU, ira/_knn.c)
+-----------------------------------
+Index: per dimension j up to `nbmax` sorted boundaries beta_j0 < beta_j1 < ... (quantiles of
+a sample of the buffer; a value holding a large share of the points, like actions clipped to
+exactly +-1, gets a bin of its own) and for every boundary a bitmap over slots,
+G[j][i] = {s : data[s, j] >= beta_ji}, stored by chunks of 4096 slots.
+
+Filter: a point at distance < t from q has |e_j| < t in every dimension (the max, or a sum of
+non-negative terms, is never below one of its terms, also after rounding; for L2 a margin of
+2^-20 covers the square root). Since fl(q - a) is monotone in a, the floats a_j with
+|fl(q_j - a_j)| < t form an interval [lo_j, hi_j], computed exactly. "a_j >= lo_j" implies
+membership of one bitmap, "a_j <= hi_j" non-membership of another; ANDing these (most
+selective first, 512 slots per AVX-512 instruction, a chunk at a time) leaves a superset of
+the points that could still enter the k nearest. Each survivor gets its exact distance as
+defined above, with an early exit once a partial max/sum reaches the current k-th (partial
+results only grow). Exact intervals (not a rounding margin) matter for ties: with half the
+actions of a saturated policy at exactly +-1, the points tied with the k-th must be filtered
+out, not checked one by one.
+
+Search: t starts as the k-th smallest exact distance from q to a strided sample of the buffer
+(an upper bound on the true k-th distance, since the sample is part of the buffer; points with
+distance <= t are accepted until k are found) and then is the current k-th distance, accepting
+only points strictly closer. Slots are scanned in increasing order, so among equal distances
+the smaller slot is found first and kept: that is the tie rule. The filter follows t as it
+shrinks. Nothing that could enter the k nearest is ever pruned, so the result is exact;
+a search that still ended with fewer than k (impossible by the argument above) would rescan
+without pruning. Queries are split into blocks that scan the chunks in step, so each chunk's
+bitmaps are reused from cache; blocks run on torch.get_num_threads() threads.
+
+Why this is fast: L-inf is a conjunction over dimensions, and explored actions are often
+saturated and clustered, which trees handle badly in high dimension (no single split
+separates them; scipy's cKDTree takes >1 s at d = 21), but a conjunction of bitmaps empties
+a chunk after ~10 ANDs.
+
+Upkeep: the index follows `buffer.count`; `sync()` (called by `search`) re-encodes only the
+slots written since the last sync (`buffer.slots_since`), a few bit flips per dimension per
+action. The boundaries are re-chosen by a full rebuild (~0.1-0.3 s at n = 5e5) once as many
+actions were inserted since the last build as the buffer held then: at each doubling while it
+fills, once per full turnover afterwards, i.e. < 1 us per insert amortised.
+
+State and checkpoints: the index holds no information beyond the buffer, and its results do
+not depend on the boundaries or the sample, so a rebuild from the buffer gives identical
+results: there is no state_dict. After `buffer.load_state_dict` (or any write to
+`buffer.data` not made through `buffer.add`) build a new index or call `rebuild()`.
+
+CUDA and backend="torch"
+------------------------
+On a CUDA device (and with backend="torch" on the CPU) the search is `brute_force_knn`,
+chunked brute force in torch, which is cheap on a GPU; on CUDA the index keeps a device copy
+of the buffer that `sync()` updates incrementally. backend="torch" is never chosen silently:
+"auto" means native on the CPU and torch on a GPU, and a failed native build raises.
+
+Build: ira/_knn.c is compiled on first use with the system gcc (-O3 -march=native) into a
+cache directory ($XDG_CACHE_HOME/ira, else ~/.cache/ira, else a temporary directory), under a
+name keyed by the source, flags, compiler and CPU; it is written to a temporary file and
+renamed into place, so concurrent processes are safe.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import hashlib
+import os
+import platform
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from ira.buffers import ActionBuffer
+
+Metric = Literal["linf", "l1", "l2"]
+Backend = Literal["auto", "native", "torch"]
+
+METRICS: tuple[str, ...] = ("linf", "l1", "l2")
+BACKENDS: tuple[str, ...] = ("auto", "native", "torch")
+_METRIC_CODE = {"linf": 0, "l1": 1, "l2": 2}
+
+_SOURCE = Path(__file__).with_name("_knn.c")
+_ABI = 5  # must match KNN_ABI in _knn.c
+_MAX_NATIVE_DIM = 64  # the kernel's per-query term buffer holds 2 * 64 terms
+_SAMPLE_SIZE = 1024  # strided sample for the initial bound on the k-th distance
+_QUERY_BLOCK = 64  # queries per work item; each block streams the bitmaps once
+_BOUNDARY_SAMPLE = 16384  # points used to choose the bin boundaries
+_MIN_REBUILD = 1024  # never re-choose boundaries more often than every this many inserts
+_BRUTE_CHUNK_ELEMS = 1 << 18  # brute force on the CPU: B * chunk distances at a time (L2-sized)
+_BRUTE_CHUNK_ELEMS_CUDA = 1 << 24  # on a GPU: fewer, larger launches
+
+
+@dataclasses.dataclass(frozen=True)
+class KNNResult:
+    """distances [B, k] float32, ascending; slots [B, k] int64 rows of buffer.data."""
+
+    distances: torch.Tensor
+    slots: torch.Tensor
+
+
+# ---------------------------------------------------------------------------------- checks
+
+
+def _check_metric(metric: str) -> None:
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}: use one of {', '.join(METRICS)}")
+
+
+def _check_k(k: int, n: int, need: int) -> None:
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"k must be a positive int, got {k!r}")
+    if n < need:
+        raise ValueError(
+            f"cannot retrieve k={k} neighbours from {n} actions: need at least {need}; "
+            "fill the buffer further (or lower k) before searching")
+
+
+def _check_queries(queries: torch.Tensor, d: int, device: torch.device) -> None:
+    if not isinstance(queries, torch.Tensor):
+        raise ValueError(f"queries must be a torch.Tensor, got {type(queries).__name__}")
+    if queries.dim() != 2 or queries.shape[1] != d:
+        raise ValueError(f"queries must have shape [B, {d}], got {list(queries.shape)}")
+    if queries.dtype != torch.float32:
+        raise ValueError(f"queries must be float32, got {queries.dtype}: call .float() first")
+    if queries.device != device:
+        raise ValueError(f"queries are on {queries.device} but the index is on {device}: "
+                         f"move them with .to('{device}')")
+    if queries.shape[0] > 0 and not bool(torch.isfinite(queries).all()):
+        raise ValueError("queries contain NaN or inf: check the policy output")
+
+
+# ---------------------------------------------------------------------------- brute force
+
+
+def _pairwise(data: torch.Tensor, queries: torch.Tensor, metric: str) -> torch.Tensor:
+    """Distances [B, c] between queries [B, d] and data [c, d] (squared for l2)."""
+    acc = torch.zeros(queries.shape[0], data.shape[0], dtype=torch.float32,
+                      device=queries.device)
+    columns = data.t().contiguous()  # [d, c]
+    e = torch.empty_like(acc)
+    for j in range(data.shape[1]):
+        torch.sub(queries[:, j:j + 1], columns[j].unsqueeze(0), out=e)  # fl(q_j - a_j)
+        if metric == "l2":
+            e.mul_(e)
+        else:
+            e.abs_()
+        if metric == "linf":
+            torch.maximum(acc, e, out=acc)
+        else:
+            acc.add_(e)
+    return acc
+
+
+def brute_force_knn(data: torch.Tensor, queries: torch.Tensor, k: int,
+                    metric: Metric = "linf") -> KNNResult:
+    """The reference: exact k nearest rows of data [n, d] for queries [B, d].
+
+    Distances follow the module docstring's definition; order is (distance, row) ascending.
+    Works on any device (data and queries on the same one); memory is bounded by chunking
+    the data (B * chunk distances at a time: 256K on the CPU, 16M on a GPU). Returns
+    distances [B, k] float32 and slots [B, k] int64 (rows of data). Requires n >= k.
+    """
+    _check_metric(metric)
+    if data.dim() != 2:
+        raise ValueError(f"data must have shape [n, d], got {list(data.shape)}")
+    n, d = data.shape
+    _check_k(k, n, k)
+    _check_queries(queries, d, data.device)
+    if data.dtype != torch.float32:
+        raise ValueError(f"data must be float32, got {data.dtype}")
+    b = queries.shape[0]
+    elems = _BRUTE_CHUNK_ELEMS if data.device.type == "cpu" else _BRUTE_CHUNK_ELEMS_CUDA
+    chunk = max(k, 64, elems // max(b, 1))
+    best = torch.empty(b, 0, dtype=torch.int64, device=data.device)
+    for start in range(0, n, chunk):
+        block = data[start:start + chunk]
+        dist = _pairwise(block, queries, metric)
+        # Non-negative float32 bits order like the floats, so (bits << 32) | row is a unique
+        # integer key whose order is exactly (distance, row): topk then has no ties.
+        rows = torch.arange(start, start + block.shape[0], device=data.device)
+        key = (dist.view(torch.int32).to(torch.int64) << 32) | rows
+        kk = min(k, key.shape[1])
+        part = torch.topk(key, kk, dim=1, largest=False, sorted=False).values
+        merged = torch.cat([best, part], dim=1)
+        best = torch.topk(merged, min(k, merged.shape[1]), dim=1, largest=False,
+                          sorted=True).values
+    distances = (best >> 32).to(torch.int32).view(torch.float32)
+    if metric == "l2":
+        distances = distances.sqrt()
+    slots = best & 0xFFFFFFFF
+    return KNNResult(distances=distances.contiguous(), slots=slots.contiguous())
+
+
+# --------------------------------------------------------------------------- native build
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernel could not be compiled or loaded."""
+
+
+_lib_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+
+
+def _cache_dir() -> Path:
+    """A writable cache directory: $XDG_CACHE_HOME/ira, ~/.cache/ira, else a temp dir."""
+    candidates = []
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    if xdg and os.path.isabs(xdg):
+        candidates.append(Path(xdg) / "ira")
+    home = os.environ.get("HOME", "")
+    if home and os.path.isabs(home):
+        candidates.append(Path(home) / ".cache" / "ira")
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    candidates.append(Path(tempfile.gettempdir()) / f"ira-cache-{uid}")
+    for path in candidates:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if os.access(path, os.W_OK | os.X_OK):
+            return path
+    raise NativeBuildError(
+        f"no writable cache directory for the native k-NN kernel (tried "
+        f"{', '.join(map(str, candidates))}): set XDG_CACHE_HOME, or pass backend='torch'")
+
+
+def _cpu_signature() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))][:2]
+    return "\n".join(keep)
+
+
+def _compile(flags: list[str], out: Path) -> None:
+    cmd = ["gcc", *flags, "-shared", "-fPIC", "-pthread", str(_SOURCE), "-o", str(out), "-lm"]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    except FileNotFoundError as exc:
+        raise NativeBuildError(
+            "gcc was not found: install it (apt-get install gcc) to build the native k-NN "
+            "kernel, or pass backend='torch'") from exc
+    if proc.returncode != 0:
+        raise NativeBuildError(f"compiling the native k-NN kernel failed ({' '.join(cmd)}):\n"
+                               f"{proc.stderr.strip()}\nfix the compiler setup or pass "
+                               "backend='torch'")
+
+
+def _gcc_version() -> str:
+    try:
+        return subprocess.run(["gcc", "--version"], capture_output=True, text=True,
+                              timeout=60).stdout.splitlines()[0]
+    except (OSError, IndexError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def load_native() -> ctypes.CDLL:
+    """Compiles (once per source/flags/compiler/CPU, cached on disk) and loads the kernel."""
+    global _lib
+    with _lib_lock:
+        if _lib is not None:
+            return _lib
+        source = _SOURCE.read_bytes()
+        base_flags = ["-O3", "-g", "-std=gnu11", "-ffp-contract=off", "-fno-math-errno"]
+        gcc = _gcc_version()
+        cache = _cache_dir()
+        last_error: Exception | None = None
+        for flags in (base_flags + ["-march=native"], base_flags):
+            key = hashlib.sha256(b"\0".join(
+                [source, " ".join(flags).encode(), gcc.encode(), _cpu_signature().encode()]
+            )).hexdigest()[:20]
+            target = cache / f"knn-{key}.so"
+            if not target.exists():
+                fd, tmp = tempfile.mkstemp(prefix=f".knn-{key}-", suffix=".so", dir=cache)
+                os.close(fd)
+                try:
+                    _compile(flags, Path(tmp))
+                    os.replace(tmp, target)  # atomic: concurrent builders all succeed
+                except NativeBuildError as exc:
+                    last_error = exc
+                    continue
+                finally:
+                    if os.path.exists(tmp):
+                        os.unlink(tmp)
+            try:
+                lib = ctypes.CDLL(str(target))
+            except OSError as exc:
+                last_error = NativeBuildError(f"loading {target} failed: {exc}; delete it "
+                                              "to rebuild, or pass backend='torch'")
+                continue
+            if lib.knn_abi_version() != _ABI:
+                last_error = NativeBuildError(f"{target} has the wrong ABI version; delete it")
+                continue
+            _declare(lib)
+            _lib = lib
+            return lib
+        assert last_error is not None
+        raise last_error
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i32, i64 = ctypes.c_void_p, ctypes.c_int32, ctypes.c_int64
+    lib.knn_chunk_size.restype = ctypes.c_int
+    lib.knn_stats_size.restype = ctypes.c_int
+    lib.knn_build.argtypes = [p, p, i64, i32]
+    lib.knn_build.restype = i64
+    lib.knn_update.argtypes = [p, p, i64, i64]
+    lib.knn_update.restype = i64
+    lib.knn_search.argtypes = [p, p, i64, p, i64, i32, i32, p, p, i32, i32, p]
+    lib.knn_search.restype = i64
+
+
+class _IndexStruct(ctypes.Structure):
+    """Mirror of `knn_index` in _knn.c; the arrays are tensors owned by the KNNIndex."""
+
+    _fields_ = [
+        ("capacity", ctypes.c_int64), ("d", ctypes.c_int32), ("nbmax", ctypes.c_int32),
+        ("bounds", ctypes.c_void_p), ("nb", ctypes.c_void_p), ("sel", ctypes.c_void_p),
+        ("bits", ctypes.c_void_p), ("codes", ctypes.c_void_p), ("m", ctypes.c_int32),
+        ("sample_n", ctypes.c_int64), ("sample", ctypes.c_void_p),
+    ]
+
+
+# ---------------------------------------------------------------------------------- index
+
+
+def _boundaries_per_dim(d: int) -> int:
+    """Bitmaps per dimension: more for small d (where bins must be fine), <= ~32 bits/coord."""
+    return min(255, max(31, 512 // d))
+
+
+def _choose_boundaries(col: torch.Tensor, nbmax: int) -> torch.Tensor:
+    """Sorted float32 boundaries (at most nbmax) from a sorted sample column [m].
+
+    Quantiles of the sample, deduplicated; a value holding more than a bin's share of the
+    sample (e.g. actions clipped to exactly +-1) also gets the boundary just above it, so that
+    it forms a bin of its own.
+    """
+    m = col.shape[0]
+    inf = torch.tensor(float("inf"))
+    nq = nbmax
+    while True:
+        idx = (torch.arange(1, nq + 1) * m) // (nq + 1)
+        cand = torch.unique(col[idx])
+        count = (torch.searchsorted(col, cand, right=True)
+                 - torch.searchsorted(col, cand, right=False))
+        heavy = cand[count * (nq + 1) > m]
+        bounds = torch.unique(torch.cat([cand, torch.nextafter(heavy, inf)]))
+        bounds = bounds[bounds > col[0]]  # a boundary at the minimum separates nothing
+        if bounds.numel() <= nbmax or nq <= 1:
+            return bounds[:nbmax]
+        nq -= max(1, bounds.numel() - nbmax)
+
+
+class KNNIndex:
+    """Exact k-NN over an ActionBuffer that follows the buffer's inserts incrementally.
+
+    See the module docstring for the definition, tie rule and algorithm.
+    """
+
+    def __init__(self, buffer: ActionBuffer, metric: Metric = "linf",
+                 device: str | torch.device = "cpu", backend: Backend = "auto"):
+        _check_metric(metric)
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
+        self.buffer = buffer
+        self.metric: str = metric
+        self.device = torch.device(device)
+        self.d = int(buffer.act_dim)
+        if buffer.data.dtype != torch.float32 or not buffer.data.is_contiguous() \
+                or buffer.data.device.type != "cpu":
+            raise ValueError("the action buffer must hold a contiguous float32 CPU tensor")
+        if backend == "auto":
+            backend = "native" if self.device.type == "cpu" else "torch"
+        if backend == "native":
+            if self.device.type != "cpu":
+                raise ValueError(f"backend='native' runs on the CPU, not {self.device}: use "
+                                 "backend='torch' (or 'auto') on a GPU")
+            if self.d > _MAX_NATIVE_DIM:
+                raise ValueError(f"backend='native' supports up to {_MAX_NATIVE_DIM} action "
+                                 f"dimensions, got {self.d}: pass backend='torch'")
+        if self.device.type == "cuda" and self.device.index is None:
+            self.device = torch.device("cuda", torch.cuda.current_device())
+        self.backend: str = backend
+        self._lib = load_native() if backend == "native" else None
+        self._seen = 0  # buffer.count when the index last caught up
+        self._built_count = -1  # buffer.count at the last full (re)build; -1: never
+        self._built_size = 0
+        self._dev_data: torch.Tensor | None = None  # CUDA copy of buffer.data
+        self._stats: torch.Tensor | None = None  # native work counters, see search_stats()
+        self.sync()
+
+    # ----------------------------------------------------------------------------- upkeep
+    def rebuild(self) -> None:
+        """Rebuilds all index state from the buffer (needed after buffer.load_state_dict)."""
+        self._built_count = -1
+        self.sync()
+
+    def sync(self) -> None:
+        """Catches up with the buffer's inserts since the last call (O(d) per insert)."""
+        buf = self.buffer
+        if buf.count < self._seen:  # the buffer was reset or reloaded: start over
+            self._built_count = -1
+        new = buf.count - self._seen
+        if self.backend == "torch":
+            if self.device.type != "cpu":
+                self._sync_device(new)
+            self._seen = buf.count
+            return
+        due = buf.count - self._built_count >= max(self._built_size, _MIN_REBUILD)
+        if self._built_count < 0 or (due and buf.size > 0):
+            self._build_native()
+            return
+        if new > 0:
+            new = min(new, buf.capacity)
+            start = (buf.ptr - new) % buf.capacity  # the first of buf.slots_since(seen)
+            bad = self._lib.knn_update(ctypes.byref(self._struct), buf.data.data_ptr(), start,
+                                       new)
+            self._seen = buf.count
+            if bad:
+                self._built_count = -1
+                raise ValueError("the action buffer holds NaN or inf actions: check what is "
+                                 "added to it")
+
+    def _sync_device(self, new: int) -> None:
+        buf = self.buffer
+        if self._dev_data is None or self._built_count < 0:
+            self._dev_data = buf.data.to(self.device)
+            self._built_count = buf.count
+        elif new > 0:
+            slots = buf.slots_since(self._seen)
+            self._dev_data[slots.to(self.device)] = buf.data[slots].to(self.device)
+
+    def _build_native(self) -> None:
+        """Chooses the boundaries from a sample of the buffer and encodes every slot."""
+        buf = self.buffer
+        n, d = buf.size, self.d
+        nbmax = _boundaries_per_dim(d)
+        chunk = self._lib.knn_chunk_size()
+        words = -(-buf.capacity // chunk) * d * nbmax * (chunk // 64)
+        if getattr(self, "_bits", None) is None or self._bits.numel() != words:
+            self._bits = torch.zeros(words, dtype=torch.int64)
+            self._codes = torch.zeros(buf.capacity, d, dtype=torch.uint8)
+        else:
+            self._bits.zero_()
+            self._codes.zero_()
+        bounds = torch.full((d, nbmax), float("inf"))
+        sel = torch.zeros(d, nbmax)
+        nb = torch.zeros(d, dtype=torch.int32)
+        if n > 0:
+            m = min(n, _BOUNDARY_SAMPLE)
+            rows = (torch.arange(m, dtype=torch.int64) * n) // m
+            columns = buf.data[rows].t().contiguous().sort(dim=1).values  # [d, m], sorted
+            for j in range(d):
+                col = columns[j]
+                b = _choose_boundaries(col, nbmax)
+                nb[j] = b.numel()
+                bounds[j, :b.numel()] = b
+                ge = m - torch.searchsorted(col, b, right=False)
+                sel[j, :b.numel()] = ge.float() / m  # share of points with a_j >= b
+        # the strided sample that gives each search its first bound on the k-th distance
+        m = min(_SAMPLE_SIZE, n // 16) // 16 * 16
+        self._sample = torch.zeros(d, max(m, 1))
+        self._bounds, self._sel, self._nb = bounds, sel, nb
+        self._struct = _IndexStruct(
+            capacity=buf.capacity, d=d, nbmax=nbmax, bounds=bounds.data_ptr(),
+            nb=nb.data_ptr(), sel=sel.data_ptr(), bits=self._bits.data_ptr(),
+            codes=self._codes.data_ptr(), m=m, sample_n=n, sample=self._sample.data_ptr())
+        bad = self._lib.knn_build(ctypes.byref(self._struct), buf.data.data_ptr(), n,
+                                  torch.get_num_threads())
+        self._built_count = buf.count
+        self._built_size = n
+        self._seen = buf.count
+        if bad:
+            self._built_count = -1
+            raise ValueError("the action buffer holds NaN or inf actions: check what is added "
+                             "to it")
+
+    def search_stats(self, reset: bool = False) -> dict[str, int]:
+        """Work counters of the native searches since the stats were last reset.
+
+        chunks: (query, 4096-slot chunk) pairs filtered; terms: bitmap passes over a chunk;
+        candidates: exact distance checks; pushes: top-k insertions; term_builds: filter
+        (re)builds; fallbacks: unpruned rescans (always 0 unless something is wrong). The
+        first call starts counting.
+        """
+        if self._lib is None:
+            return {}
+        if self._stats is None or reset:
+            self._stats = torch.zeros(self._lib.knn_stats_size(), dtype=torch.int64)
+        names = ("chunks", "terms", "candidates", "pushes", "term_builds", "fallbacks")
+        return dict(zip(names, self._stats.tolist()))
+
+    # ----------------------------------------------------------------------------- search
+    def search(self, queries: torch.Tensor, k: int) -> KNNResult:
+        """Exact k nearest buffer actions of queries [B, d] (float32 on `device`).
+
+        Returns distances [B, k] float32 ascending and slots [B, k] int64 (on `device`) such
+        that buffer.data[slots] are the neighbours; ties ordered by slot.
+        """
+        _check_k(k, self.buffer.size, k + 1)
+        _check_queries(queries, self.d, self.device)
+        self.sync()
+        n = self.buffer.size
+        if self.backend == "torch":
+            data = self.buffer.actions if self._dev_data is None else self._dev_data[:n]
+            return brute_force_knn(data, queries, k, self.metric)  # type: ignore[arg-type]
+        q = queries.contiguous()
+        b = q.shape[0]
+        dist = torch.empty(b, k, dtype=torch.float32)
+        slots = torch.empty(b, k, dtype=torch.int64)
+        if b == 0:
+            return KNNResult(dist, slots)
+        status = self._lib.knn_search(
+            ctypes.byref(self._struct), self.buffer.data.data_ptr(), n, q.data_ptr(), b, k,
+            _METRIC_CODE[self.metric], dist.data_ptr(), slots.data_ptr(),
+            torch.get_num_threads(), _QUERY_BLOCK,
+            None if self._stats is None else self._stats.data_ptr())
+        if status < 0:
+            raise MemoryError("the native k-NN search could not allocate its work buffers")
+        if self.metric == "l2":
+            dist.sqrt_()  # the kernel ranks by the squared distance
+        return KNNResult(dist, slots)
