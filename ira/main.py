@@ -57,6 +57,22 @@ def _parse_flags(argv: list[str]) -> list[str]:
     return []
 
 
+def _lock(workdir: str):
+    """Holds an exclusive lock on the workdir for the life of the process."""
+    import fcntl
+
+    f = open(os.path.join(workdir, LOCK_NAME), "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise UsageError(f"another process is training in {workdir}: wait for it, or pass "
+                         "another --workdir") from None
+    return f
+
+
+LOCK_NAME = ".lock"
+
+
 def _check_writable(workdir: str) -> None:
     try:
         os.makedirs(workdir, exist_ok=True)
@@ -124,6 +140,7 @@ def main(argv: list[str]) -> None:
     trainer = None
     try:
         _check_writable(workdir)
+        lock = _lock(workdir)  # noqa: F841 - released when the process exits
         ckpt.remove_partial(workdir)
         resume_state = None
         if ckpt.exists(workdir) and not _FRESH.value:

@@ -79,3 +79,27 @@ def test_too_large_buffer_fails_at_start_up(tmp_path):
                     *flag_overrides(**{"agent.replay_size": 10**11})])
     assert p.returncode == 2
     assert "lower its size" in one_error_line(p)
+
+
+def test_second_process_on_the_same_workdir_is_refused(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from .helpers import ROOT
+
+    workdir = tmp_path / "run"
+    args = [*TD3, f"--workdir={workdir}", *flag_overrides(num_steps=3000)]
+    first = subprocess.Popen([sys.executable, "-m", "ira.main", *args], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while not (workdir / "metrics.jsonl").exists():
+            assert time.time() < deadline and first.poll() is None
+            time.sleep(0.1)
+        second = run_binary(args)
+        assert second.returncode == 2
+        assert "another process is training" in one_error_line(second)
+    finally:
+        first.kill()
+        first.wait()

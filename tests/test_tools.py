@@ -65,13 +65,13 @@ def test_sweep_skips_finished_runs(tmp_path):
             "--variant=:", "--variant=k5:ira.k=5"]
     p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.splitlines()[0] == "16 runs, 0 finished, 16 to run"
+    assert p.stdout.splitlines()[0] == "16 runs, 0 finished, 0 running elsewhere, 16 to run"
     assert "--config.ira.k=5" in p.stdout and "walker-walk/ira-k5/seed1" in p.stdout
     done = root / "cheetah-run" / "td3" / "seed0"
     done.mkdir(parents=True)
     (done / "summary.json").write_text(json.dumps({"step": 1000}))
     p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.stdout.splitlines()[0] == "16 runs, 1 finished, 15 to run"
+    assert p.stdout.splitlines()[0] == "16 runs, 1 finished, 0 running elsewhere, 15 to run"
     assert f"--workdir={done} " not in p.stdout
 
 

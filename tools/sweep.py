@@ -39,6 +39,21 @@ class Job:
     argv: list[str]
     num_steps: int
 
+    def running(self) -> bool:
+        """Another process (e.g. a second sweep) holds the run's workdir lock."""
+        import fcntl
+
+        path = os.path.join(self.workdir, ".lock")
+        if not os.path.exists(path):
+            return False
+        with open(path) as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(f, fcntl.LOCK_UN)
+        return False
+
     def finished(self) -> bool:
         path = os.path.join(self.workdir, "summary.json")
         if not os.path.exists(path):
@@ -134,8 +149,11 @@ def main() -> None:
             variants[name] = [kv for kv in rest.split(",") if kv]
     jobs = make_jobs(a.root, a.tasks.split(","), a.algorithms.split(","),
                      [int(s) for s in a.seeds.split(",")], a.num_steps, variants, a.extra)
-    todo = [j for j in jobs if not j.finished()]
-    print(f"{len(jobs)} runs, {len(jobs) - len(todo)} finished, {len(todo)} to run", flush=True)
+    finished = [j for j in jobs if j.finished()]
+    busy = [j for j in jobs if not j.finished() and j.running()]
+    todo = [j for j in jobs if j not in finished and j not in busy]
+    print(f"{len(jobs)} runs, {len(finished)} finished, {len(busy)} running elsewhere, "
+          f"{len(todo)} to run", flush=True)
     if a.dry_run:
         for j in todo:
             print(" ".join(j.argv))
