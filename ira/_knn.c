@@ -38,11 +38,13 @@
 #define MAX_TERM_SEL 0.97f        /* a term passing more than this share is not worth a load */
 
 #define PREFETCH_AHEAD 16         /* candidate rows prefetched ahead of their exact check */
+#define REFILTER_MIN 64           /* candidates left that make a tighter bound re-filter */
 #define SAMPLE_GROUP 16           /* sample distances are computed 16 points at a time */
 
 enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
 
-enum { ST_CHUNKS, ST_TERMS, ST_CANDIDATES, ST_PUSHES, ST_TERM_BUILDS, ST_FALLBACKS, ST_N };
+enum { ST_CHUNKS, ST_TERMS, ST_CANDIDATES, ST_PUSHES, ST_TERM_BUILDS, ST_FALLBACKS,
+       ST_REFILTERS, ST_N };
 
 /* The index, shared with Python (ctypes.Structure KNNIndexStruct); arrays are tensors
  * owned by the Python object. */
@@ -555,19 +557,50 @@ static int filter_chunk(const search_ctx *x, int64_t c, const qstate *st, int32_
     return nc;
 }
 
-/* Exact distances of the candidates of chunk c; the better ones enter the top-k list. */
-static void check_candidates(const search_ctx *x, int64_t c, qstate *st, const int32_t *cand,
-                             int nc, int64_t *stats) {
+/* Rebuilds the filter of a query whose bound has tightened enough to change it; returns
+ * whether it did. */
+static inline int refresh_terms(const search_ctx *x, qstate *st, int64_t *stats) {
+    if (!st->dirty) return 0;
+    st->dirty = 0;
+    if (!(st->bound > 0.0f)) { /* distances are >= 0: the list cannot change any more */
+        st->done = 1;
+        return 1;
+    }
+    if (st->bound < st->tfilt && st->bound <= st->tnext * (1.0f + 1e-5f)) {
+        make_terms(x, st, st->bound, 0);
+        stats[ST_TERM_BUILDS]++;
+        return 1;
+    }
+    return 0;
+}
+
+/* Exact distances of the candidates of chunk c (ascending offsets in cand); the better ones
+ * enter the top-k list. When the bound tightens with many candidates left (a loose first
+ * bound, or many points tied at the k-th distance), the rest of the chunk is filtered again
+ * with the tighter bound, into `spare` (a buffer of CHUNK). */
+static void check_candidates(const search_ctx *x, int64_t c, qstate *st, int32_t *cand, int nc,
+                             int32_t *spare, int64_t *stats) {
     int64_t slot0 = c * CHUNK;
     const float *rows = x->data + slot0 * x->d;
+    int32_t *base = cand; /* the buffer that holds the current list */
     for (int i = 0; i < nc; i++) {
         if (i + PREFETCH_AHEAD < nc)
             __builtin_prefetch(rows + (int64_t)cand[i + PREFETCH_AHEAD] * x->d);
         float dist = exact_dist(st->q, rows + (int64_t)cand[i] * x->d, x->d, x->metric,
                                 st->bound);
-        if (dist < st->bound) {
-            push(st, x->k, dist, slot0 + cand[i]);
-            stats[ST_PUSHES]++;
+        if (!(dist < st->bound)) continue;
+        push(st, x->k, dist, slot0 + cand[i]);
+        stats[ST_PUSHES]++;
+        if (st->dirty && (nc - i > REFILTER_MIN || !(st->bound > 0.0f))) {
+            int rebuilt = refresh_terms(x, st, stats);
+            if (st->done) return;
+            if (!rebuilt || st->nterms == 0) continue; /* the filter would not change */
+            stats[ST_REFILTERS]++;
+            int done_to = cand[i], n2 = filter_chunk(x, c, st, spare, stats), first = 0;
+            while (first < n2 && spare[first] <= done_to) first++;
+            int32_t *old = base; /* finished with: free for the next re-filter */
+            base = spare, cand = spare + first, nc = n2 - first, i = -1;
+            spare = old;
         }
     }
 }
@@ -665,7 +698,7 @@ static void search_task(void *arg, int64_t task) {
     int16_t *tpos = (int16_t *)malloc(sizeof(int16_t) * nq * nside);
     float *tsel = (float *)malloc(sizeof(float) * nq * nside);
     float *top = (float *)malloc(sizeof(float) * k);
-    int32_t *cand = (int32_t *)malloc(sizeof(int32_t) * 2 * CHUNK);
+    int32_t *cand = (int32_t *)malloc(sizeof(int32_t) * 3 * CHUNK);
     if (!st || !off || !neg || !side || !code || !tpos || !tsel || !top || !cand) {
         __atomic_store_n(&x->status, -1, __ATOMIC_RELAXED);
         goto done;
@@ -692,21 +725,19 @@ static void search_task(void *arg, int64_t task) {
             for (int i = 0; i < nq; i++) {
                 qstate *s = &st[i];
                 if (s->done || (pass == 1 && s->count == k)) continue;
-                if (s->dirty) {
-                    s->dirty = 0;
-                    if (s->bound < s->tfilt && s->bound <= s->tnext * (1.0f + 1e-5f)) {
-                        make_terms(x, s, s->bound, 0);
-                        stats[ST_TERM_BUILDS]++;
-                        if (s->done) continue;
-                    }
-                }
+                refresh_terms(x, s, stats);
+                if (s->done) continue;
                 int nc = filter_chunk(x, c, s, cand + buf * CHUNK, stats);
-                if (pend) check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, stats);
+                if (pend)
+                    check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc,
+                                     cand + 2 * CHUNK, stats);
                 pend = nc > 0 ? s : NULL;
                 pend_nc = nc;
                 if (pend) buf = 1 - buf;
             }
-            if (pend) check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, stats);
+            if (pend)
+                check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, cand + 2 * CHUNK,
+                                 stats);
         }
         /* Safety net: should a sample bound ever have been too tight (fewer than k found),
          * those queries rescan without pruning. The argument in retrieval.py rules it out. */

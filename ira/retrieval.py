@@ -109,7 +109,7 @@ _METRIC_CODE = {"linf": 0, "l1": 1, "l2": 2}
 _SOURCE = Path(__file__).with_name("_knn.c")
 _ABI = 5  # must match KNN_ABI in _knn.c
 _MAX_NATIVE_DIM = 64  # the kernel's per-query term buffer holds 2 * 64 terms
-_SAMPLE_SIZE = 1024  # strided sample for the initial bound on the k-th distance
+_SAMPLE_SIZE = 2048  # strided sample for the initial bound on the k-th distance
 _QUERY_BLOCK = 64  # queries per work item; each block streams the bitmaps once
 _BOUNDARY_SAMPLE = 16384  # points used to choose the bin boundaries
 _MIN_REBUILD = 1024  # never re-choose boundaries more often than every this many inserts
@@ -354,8 +354,9 @@ class _IndexStruct(ctypes.Structure):
 
 
 def _boundaries_per_dim(d: int) -> int:
-    """Bitmaps per dimension: more for small d (where bins must be fine), <= ~32 bits/coord."""
-    return min(255, max(31, 512 // d))
+    """Bitmaps per dimension: fine bins where few dimensions must do all the filtering, few
+    where many dimensions share it and the bitmaps' memory traffic dominates (measured)."""
+    return 255 if d == 1 else 127 if d == 2 else 63 if d <= 4 else 31
 
 
 def _choose_boundaries(col: torch.Tensor, nbmax: int) -> torch.Tensor:
@@ -510,14 +511,16 @@ class KNNIndex:
 
         chunks: (query, 4096-slot chunk) pairs filtered; terms: bitmap passes over a chunk;
         candidates: exact distance checks; pushes: top-k insertions; term_builds: filter
-        (re)builds; fallbacks: unpruned rescans (always 0 unless something is wrong). The
-        first call starts counting.
+        (re)builds; fallbacks: unpruned rescans (always 0 unless something is wrong);
+        refilters: chunks filtered again mid-way with a tighter bound. The first call starts
+        counting.
         """
         if self._lib is None:
             return {}
         if self._stats is None or reset:
             self._stats = torch.zeros(self._lib.knn_stats_size(), dtype=torch.int64)
-        names = ("chunks", "terms", "candidates", "pushes", "term_builds", "fallbacks")
+        names = ("chunks", "terms", "candidates", "pushes", "term_builds", "fallbacks",
+                 "refilters")
         return dict(zip(names, self._stats.tolist()))
 
     # ----------------------------------------------------------------------------- search

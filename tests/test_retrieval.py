@@ -197,6 +197,24 @@ def test_large_k_and_threads():
         torch.set_num_threads(threads)
 
 
+@pytest.mark.parametrize("kind,d,n,k,metric", [("grid", 3, 20_000, 40, "linf"),
+                                                ("saturated", 8, 20_000, 100, "linf"),
+                                                ("uniform", 1, 20_000, 30, "l2"),
+                                                ("saturated", 19, 16_291, 25, "l1")])
+def test_heavy_candidate_lists(kind, d, n, k, metric):
+    """Many candidates per chunk: the bound tightens while they are checked, and the rest of
+    the chunk is filtered again (several times per chunk) or, where no filter helps (L1 at
+    d = 19), checked exhaustively."""
+    buf = filled_buffer(kind, n, d, seed=1)
+    index = KNNIndex(buf, metric=metric)
+    gen = torch.Generator().manual_seed(2)
+    q = torch.cat([make_actions(kind, 16, d, gen), torch.rand(8, d, generator=gen) * 3 - 1.5])
+    index.search_stats(reset=True)
+    assert_identical(index.search(q, k), brute_force_knn(buf.actions, q, k, metric))
+    if metric == "linf":
+        assert index.search_stats()["refilters"] > 0
+
+
 # ---------------------------------------------------------------------------- tie rule
 
 

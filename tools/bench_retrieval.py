@@ -71,11 +71,11 @@ def brute_force_cdist(data: torch.Tensor, queries: torch.Tensor, k: int,
     return best.sort(dim=1).values
 
 
-def _stats(times_s: list[float]) -> tuple[float, float]:
-    """Median and 90th percentile, in milliseconds."""
+def _stats(times_s: list[float]) -> tuple[float, float, float]:
+    """Median, 90th percentile and minimum, in milliseconds."""
     ms = sorted(t * 1e3 for t in times_s)
     p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
-    return statistics.median(ms), p90
+    return statistics.median(ms), p90, ms[0]
 
 
 def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: int = 10,
@@ -114,14 +114,15 @@ def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: in
         exact &= bool(torch.equal(ours, ref)) if metric == "linf" else \
             bool(torch.allclose(ours, ref, rtol=1e-5, atol=1e-6))
     del res
-    ours_med, ours_p90 = _stats(cycles)
-    bf_med, bf_p90 = _stats(brute)
+    ours_med, ours_p90, ours_min = _stats(cycles)
+    bf_med, bf_p90, bf_min = _stats(brute)
     per_query = {key: value / (repeats * batch) for key, value in work.items()}
     return {
         "dataset": dataset, "d": d, "n": n, "k": k, "batch": batch, "metric": metric,
         "threads": torch.get_num_threads(), "repeats": repeats, "bf_repeats": bf_repeats,
         "ours_median_ms": round(ours_med, 3), "ours_p90_ms": round(ours_p90, 3),
-        "brute_median_ms": round(bf_med, 2), "brute_p90_ms": round(bf_p90, 2),
+        "ours_min_ms": round(ours_min, 3), "brute_median_ms": round(bf_med, 2),
+        "brute_p90_ms": round(bf_p90, 2), "brute_min_ms": round(bf_min, 2),
         "speedup": round(bf_med / ours_med, 1), "exact": exact,
         "build_ms": round(build_s * 1e3, 1),
         # a full rebuild happens once per `n` inserts when the buffer is full
@@ -147,14 +148,16 @@ def run(dims=(1, 2, 4, 6, 12, 21), sizes=(100_000, 200_000, 500_000), datasets=D
     return rows
 
 
-HEADER = ("| data set | d | n | ours median ms | ours p90 ms | brute force median ms | "
-          "speedup | exact | candidates/query | load |")
-RULE = "|---|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
+HEADER = ("| data set | d | n | ours median ms | ours p90 ms | ours min ms | "
+          "brute force median ms | brute min ms | speedup (medians) | exact | "
+          "candidates/query | load |")
+RULE = "|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
 
 
 def format_row(row: dict) -> str:
     return (f"| {row['dataset']} | {row['d']} | {row['n']:,} | {row['ours_median_ms']:.2f} | "
-            f"{row['ours_p90_ms']:.2f} | {row['brute_median_ms']:.0f} | "
+            f"{row['ours_p90_ms']:.2f} | {row['ours_min_ms']:.2f} | "
+            f"{row['brute_median_ms']:.0f} | {row['brute_min_ms']:.0f} | "
             f"{row['speedup']:.0f}x | {'yes' if row['exact'] else 'NO'} | "
             f"{row['candidates_per_query']:.0f} | {row['load_before']:.1f} |")
 
