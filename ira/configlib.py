@@ -39,8 +39,10 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "peer": AlgorithmSpec(2, 2, 0.2, "none", False, peer=True),
 }
 
-# Fields a resumed run may change; everything else must match the checkpoint.
-BUDGET_KEYS = ("num_steps", "logging.progress", "logging.console_every")
+# Fields a resumed run may change (the budget and what is logged, which does not change
+# the learning); everything else must match the checkpoint.
+BUDGET_KEYS = ("num_steps",)
+BUDGET_PREFIXES = ("logging.",)
 
 _CHOICES = {
     "ira.metric": ("linf", "l1", "l2"),
@@ -162,6 +164,8 @@ def with_budget(saved: dict, new: config_dict.ConfigDict) -> config_dict.ConfigD
     merged = config_dict.ConfigDict(saved, type_safe=True)
     for path in BUDGET_KEYS:
         _set(merged, path, get(new, path))
+    with merged.unlocked():
+        merged.logging = config_dict.ConfigDict(new.logging.to_dict(), type_safe=True)
     validate(merged)
     merged.lock()
     return merged
@@ -171,7 +175,8 @@ def to_json(config: config_dict.ConfigDict) -> str:
     return json.dumps(config.to_dict(), indent=2, sort_keys=True)
 
 
-def differing_keys(a: dict, b: dict, ignore: tuple[str, ...] = BUDGET_KEYS) -> list[str]:
+def differing_keys(a: dict, b: dict, ignore: tuple[str, ...] = BUDGET_KEYS,
+                   ignore_prefixes: tuple[str, ...] = BUDGET_PREFIXES) -> list[str]:
     """Leaf paths whose values differ between two config dicts (ignoring budget keys)."""
 
     def flat(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -185,7 +190,8 @@ def differing_keys(a: dict, b: dict, ignore: tuple[str, ...] = BUDGET_KEYS) -> l
 
     fa, fb = flat(a), flat(b)
     keys = sorted(set(fa) | set(fb))
-    return [k for k in keys if k not in ignore and fa.get(k) != fb.get(k)]
+    return [k for k in keys if k not in ignore and not k.startswith(ignore_prefixes)
+            and fa.get(k) != fb.get(k)]
 
 
 class AccessRecorder:

@@ -109,6 +109,11 @@ class DMCEnv:
                     frames)
 
     @property
+    def control_timestep(self) -> float:
+        """Seconds of simulated time per simulator frame."""
+        return float(self._env.control_timestep())
+
+    @property
     def task_random(self) -> np.random.RandomState:
         """The task's RNG: with it restored, the next reset() starts the same episode."""
         return self._env.task.random

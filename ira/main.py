@@ -123,6 +123,14 @@ def main(argv: list[str]) -> None:
         detail = str(e).strip().splitlines()[-1].strip()
         _fail(f"cannot load the config file ({detail}): pass an existing file such as "
               "--config=configs/cheetah.py")
+    lc = loaded.logging
+    if lc.render.enabled and (lc.rerun.enabled or lc.mcap.enabled):
+        from ira.sinks.render import ensure_backend  # must run before dm_control is imported
+
+        try:
+            ensure_backend()
+        except RenderingUnavailableError as e:
+            _fail(str(e))
     try:
         config = configlib.resolve(loaded)
     except configlib.ConfigError as e:
@@ -180,8 +188,8 @@ def main(argv: list[str]) -> None:
         logger.text(trainer.clock(), f"done: score (mean of the last "
                     f"{config.score_last_evals} evaluations) {summary['score']}")
         logger.close()
-    except (UsageError, ckpt.CheckpointError, RenderingUnavailableError,
-            BufferTooLargeError) as e:
+    except (UsageError, configlib.ConfigError, ckpt.CheckpointError,
+            RenderingUnavailableError, BufferTooLargeError) as e:
         _fail(str(e))
     except NonFiniteError as e:
         _fail(str(e), status=3)

@@ -15,7 +15,7 @@ TINY_OVERRIDES = {
     "env.time_limit": 0.5, "num_steps": 300, "start_steps": 100, "eval_every": 100,
     "eval_episodes": 2, "checkpoint_every": 100, "log_every": 50, "agent.hidden": (32, 32),
     "agent.batch_size": 32, "agent.replay_size": 10_000, "ira.buffer_size": 1000,
-    "ira.k": 4, "logging.progress": False,
+    "ira.k": 4, "logging.progress": False, "logging.render.enabled": False,
 }
 
 

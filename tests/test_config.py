@@ -50,6 +50,7 @@ def test_differing_keys_ignores_budget():
     a = base.get_config().to_dict()
     b = base.get_config().to_dict()
     b["num_steps"] = 5
+    b["logging"]["render"]["enabled"] = False  # what is logged may change on resume
     assert configlib.differing_keys(a, b) == []
     b["ira"]["k"] = 3
     b["agent"]["hidden"] = (64, 64)

@@ -100,7 +100,7 @@ class EvalHooks:
 
 def control_timestep(env) -> float:
     """Seconds per simulator frame of a `DMCEnv` (the suite's control timestep)."""
-    return float(env._env.control_timestep())
+    return env.control_timestep
 
 
 def draw_probes(replay, num: int, seed: int) -> np.ndarray | None:
