@@ -30,7 +30,7 @@
 #include <immintrin.h>
 #endif
 
-#define KNN_ABI 5
+#define KNN_ABI 6
 #define CHUNK 4096                /* slots per chunk */
 #define WORDS (CHUNK / 64)        /* uint64 words per bitmap per chunk */
 #define BLOCK_WORDS 8             /* one 512-bit block = 512 slots */
@@ -46,8 +46,8 @@ enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
 enum { ST_CHUNKS, ST_TERMS, ST_CANDIDATES, ST_PUSHES, ST_TERM_BUILDS, ST_FALLBACKS,
        ST_REFILTERS, ST_N };
 
-/* The index, shared with Python (ctypes.Structure KNNIndexStruct); arrays are tensors
- * owned by the Python object. */
+/* The index, shared with Python (ctypes.Structure _IndexStruct in ira/retrieval.py); the
+ * arrays are tensors owned by the KNNIndex. */
 typedef struct {
     int64_t capacity;
     int32_t d, nbmax;
@@ -259,8 +259,12 @@ typedef struct {
     float *out_d;
     int64_t *out_s;
     int64_t *stats; /* optional counters, see ST_* */
+    int flags;      /* FLAG_* */
     int64_t status; /* < 0: a task could not allocate its work buffers */
 } search_ctx;
+
+/* Test hook: start every query from a far too tight bound, so that the safety net runs. */
+#define FLAG_TEST_FALLBACK 1
 
 /* Per-query search state. A "side" is one end of a dimension's interval: side 2j is
  * a_j >= lo_j, side 2j+1 is a_j <= hi_j. */
@@ -274,6 +278,8 @@ typedef struct {
     int count;      /* neighbours found so far (<= k) */
     int dirty;      /* bound tightened since the terms were made */
     int done;       /* no point can enter the list any more */
+    int coded;      /* `code` holds valid codes (for a bound >= the current one) */
+    int rescan;     /* in the unpruned second pass */
     int nterms;     /* filter terms, in the order they are applied */
     int nfirst;     /* leading terms applied before testing for survivors */
     int32_t *off;   /* [2d] per term: offset of its bitmap within a chunk */
@@ -401,10 +407,12 @@ static void make_terms(const search_ctx *x, qstate *st, float t, int fresh) {
     int nside = 2 * x->d;
     st->tfilt = t;
     if (!(t < INFINITY)) {
-        st->nterms = st->nfirst = 0;
+        st->nterms = st->nfirst = st->coded = 0;
         for (int sd = 0; sd < nside; sd++) st->tpos[sd] = -1;
         return;
     }
+    if (!st->coded) fresh = 1;
+    st->coded = 1;
     uint64_t changed[2] = {0, 0};
     if (!update_codes(x, st, t, fresh, changed)) { /* nothing can beat the current k-th */
         st->done = 1;
@@ -681,8 +689,8 @@ static float sample_bound(const search_ctx *x, const float *q, float *top) {
 }
 
 /* One task: a block of queries scans all chunks, chunk by chunk, so that each chunk's
- * bitmaps are reused from L2 by the whole block. The exact checks of a query's candidates wait until the next query has been filtered,
- * so that their rows arrive in the meantime. */
+ * bitmaps are reused from L2 by the whole block. The exact checks of a query's candidates
+ * wait until the next query has been filtered, so that their rows arrive meanwhile. */
 static void search_task(void *arg, int64_t task) {
     search_ctx *x = (search_ctx *)arg;
     const knn_index *ix = x->ix;
@@ -711,7 +719,7 @@ static void search_task(void *arg, int64_t task) {
         s->off = off + i * nside, s->neg = neg + i * nside;
         s->side = side + i * nside, s->code = code + i * nside;
         s->tpos = tpos + i * nside, s->tsel = tsel + i * nside;
-        float t0 = sample_bound(x, s->q, top);
+        float t0 = x->flags & FLAG_TEST_FALLBACK ? 0.0f : sample_bound(x, s->q, top);
         /* accept dist <= t0, which at least k sample points satisfy */
         s->bound = t0 < INFINITY ? next_up(t0) : INFINITY;
         make_terms(x, s, s->bound, 1);
@@ -724,7 +732,7 @@ static void search_task(void *arg, int64_t task) {
             int pend_nc = 0, buf = 0;
             for (int i = 0; i < nq; i++) {
                 qstate *s = &st[i];
-                if (s->done || (pass == 1 && s->count == k)) continue;
+                if (s->done || (pass == 1 && !s->rescan)) continue;
                 refresh_terms(x, s, stats);
                 if (s->done) continue;
                 int nc = filter_chunk(x, c, s, cand + buf * CHUNK, stats);
@@ -745,7 +753,7 @@ static void search_task(void *arg, int64_t task) {
         for (int i = 0; i < nq; i++) {
             qstate *s = &st[i];
             if (s->count == k) continue;
-            again = 1;
+            again = s->rescan = 1;
             stats[ST_FALLBACKS]++;
             s->bound = INFINITY;
             s->count = s->dirty = s->done = 0;
@@ -762,14 +770,15 @@ done:
 
 /* Exact k nearest neighbours of the B queries Q [B][d] among slots 0..n-1 (n >= k):
  * out_d [B][k] ascending, out_s [B][k], ties broken by the smaller slot. `stats` (or NULL)
- * gets ST_N counters added. Returns 0, or -1 if work buffers could not be allocated. */
+ * gets ST_N counters added; flags: FLAG_* (tests only). Returns 0, or -1 if work buffers
+ * could not be allocated. */
 int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const float *Q, int64_t B,
                    int32_t k, int32_t metric, float *out_d, int64_t *out_s, int32_t nthreads,
-                   int32_t block, int64_t *stats) {
+                   int32_t block, int64_t *stats, int32_t flags) {
     search_ctx x;
     memset(&x, 0, sizeof x);
     x.ix = ix, x.data = data, x.n = n, x.d = ix->d, x.k = k, x.metric = metric;
-    x.Q = Q, x.B = B, x.out_d = out_d, x.out_s = out_s, x.stats = stats;
+    x.Q = Q, x.B = B, x.out_d = out_d, x.out_s = out_s, x.stats = stats, x.flags = flags;
     x.block = block > 0 ? block : 64;
     parallel_for(nthreads, (B + x.block - 1) / x.block, search_task, &x);
     return x.status;

@@ -107,7 +107,7 @@ BACKENDS: tuple[str, ...] = ("auto", "native", "torch")
 _METRIC_CODE = {"linf": 0, "l1": 1, "l2": 2}
 
 _SOURCE = Path(__file__).with_name("_knn.c")
-_ABI = 5  # must match KNN_ABI in _knn.c
+_ABI = 6  # must match KNN_ABI in _knn.c
 _MAX_NATIVE_DIM = 64  # the kernel's per-query term buffer holds 2 * 64 terms
 _SAMPLE_SIZE = 2048  # strided sample for the initial bound on the k-th distance
 _QUERY_BLOCK = 64  # queries per work item; each block streams the bitmaps once
@@ -335,7 +335,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.knn_build.restype = i64
     lib.knn_update.argtypes = [p, p, i64, i64]
     lib.knn_update.restype = i64
-    lib.knn_search.argtypes = [p, p, i64, p, i64, i32, i32, p, p, i32, i32, p]
+    lib.knn_search.argtypes = [p, p, i64, p, i64, i32, i32, p, p, i32, i32, p, i32]
     lib.knn_search.restype = i64
 
 
@@ -418,6 +418,7 @@ class KNNIndex:
         self._built_size = 0
         self._dev_data: torch.Tensor | None = None  # CUDA copy of buffer.data
         self._stats: torch.Tensor | None = None  # native work counters, see search_stats()
+        self._test_flags = 0  # 1: start from a far too tight bound (tests the safety net)
         self.sync()
 
     # ----------------------------------------------------------------------------- upkeep
@@ -547,7 +548,7 @@ class KNNIndex:
             ctypes.byref(self._struct), self.buffer.data.data_ptr(), n, q.data_ptr(), b, k,
             _METRIC_CODE[self.metric], dist.data_ptr(), slots.data_ptr(),
             torch.get_num_threads(), _QUERY_BLOCK,
-            None if self._stats is None else self._stats.data_ptr())
+            None if self._stats is None else self._stats.data_ptr(), self._test_flags)
         if status < 0:
             raise MemoryError("the native k-NN search could not allocate its work buffers")
         if self.metric == "l2":

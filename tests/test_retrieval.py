@@ -215,6 +215,18 @@ def test_heavy_candidate_lists(kind, d, n, k, metric):
         assert index.search_stats()["refilters"] > 0
 
 
+@pytest.mark.parametrize("metric", retrieval.METRICS)
+def test_safety_net_rescan_is_exact(metric):
+    """The unpruned rescan (never needed in practice) is exact too: force it."""
+    buf = filled_buffer("saturated", 9000, 5, seed=3)
+    q = make_actions("saturated", 12, 5, torch.Generator().manual_seed(4))
+    index = KNNIndex(buf, metric=metric)
+    index._test_flags = 1
+    index.search_stats(reset=True)
+    assert_identical(index.search(q, 10), brute_force_knn(buf.actions, q, 10, metric))
+    assert index.search_stats()["fallbacks"] > 0
+
+
 # ---------------------------------------------------------------------------- tie rule
 
 
