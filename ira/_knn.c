@@ -30,7 +30,7 @@
 #include <immintrin.h>
 #endif
 
-#define KNN_ABI 6
+#define KNN_ABI 7
 #define CHUNK 4096                /* slots per chunk */
 #define WORDS (CHUNK / 64)        /* uint64 words per bitmap per chunk */
 #define BLOCK_WORDS 8             /* one 512-bit block = 512 slots */
@@ -39,6 +39,7 @@
 
 #define PREFETCH_AHEAD 16         /* candidate rows prefetched ahead of their exact check */
 #define REFILTER_MIN 64           /* candidates left that make a tighter bound re-filter */
+#define DENSE_MIN 128             /* l1/l2 candidates of a chunk checked 16 at a time */
 #define SAMPLE_GROUP 16           /* sample distances are computed 16 points at a time */
 
 enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
@@ -59,6 +60,8 @@ typedef struct {
     int32_t m;           /* sample size (a multiple of SAMPLE_GROUP), 0 = no sample */
     int64_t sample_n;    /* sample point p is slot (p * sample_n) / m */
     float *sample;       /* [d][m] the sample points' coordinates, structure of arrays */
+    float *soa;          /* [chunks][d][CHUNK] copy of the data by dimension, or NULL
+                          * (kept for l1/l2, whose filters leave many candidates) */
 } knn_index;
 
 int knn_abi_version(void) { return KNN_ABI; }
@@ -135,6 +138,9 @@ static int encode_slot(knn_index *ix, const float *data, int64_t s) {
         bad += !isfinite(v);
         set_code(ix, s, j, code_of(ix->bounds + (size_t)j * ix->nbmax, ix->nb[j], v));
     }
+    if (ix->soa)
+        for (int j = 0; j < d; j++)
+            ix->soa[((size_t)(s / CHUNK) * d + j) * CHUNK + s % CHUNK] = data[s * d + j];
     if (ix->m > 0 && s < ix->sample_n) {
         int64_t p = (s * ix->m + ix->sample_n - 1) / ix->sample_n; /* ceil(s m / sample_n) */
         if (p < ix->m && (p * ix->sample_n) / ix->m == s)
@@ -178,6 +184,11 @@ static void build_chunk(void *arg, int64_t c) {
             val[r] = x->data[(s0 + r) * d + j];
             bad += !isfinite(val[r]);
             cnt32[r] = 0;
+        }
+        if (ix->soa) {
+            float *dst = ix->soa + ((size_t)c * d + j) * CHUNK;
+            memcpy(dst, val, sizeof(float) * cnt);
+            memset(dst + cnt, 0, sizeof(float) * (CHUNK - cnt));
         }
         for (int i = 0; i < nb; i++) { /* code = number of boundaries <= value (vectorised) */
             float bi = b[i];
@@ -513,11 +524,19 @@ static inline int chunk_any(const blk_t *acc) {
     return blk_any(o);
 }
 
+/* The survivors of a chunk's filter: a list of offsets, or (for many l1/l2 survivors, which
+ * are checked 16 at a time) a bit mask over the chunk. */
+typedef struct {
+    int n, dense;
+    uint64_t mask[WORDS];
+    int32_t list[CHUNK];
+} survivors;
+
 /* Filters chunk c for one query: its terms, each over the whole chunk (term-major, eight
  * independent accumulators), the leading ones unconditionally, the rest while anything
- * survives. Writes the surviving slots (relative to the chunk) to cand, prefetches the
- * first rows, and returns their count. */
-static int filter_chunk(const search_ctx *x, int64_t c, const qstate *st, int32_t *cand,
+ * survives. Stores the survivors (none past the filled part) in *out, prefetches the first
+ * rows of a list, and returns their count. */
+static int filter_chunk(const search_ctx *x, int64_t c, const qstate *st, survivors *out,
                         int64_t *stats) {
     const knn_index *ix = x->ix;
     const uint64_t *cb = ix->bits + (size_t)c * x->d * ix->nbmax * WORDS;
@@ -542,25 +561,40 @@ static int filter_chunk(const search_ctx *x, int64_t c, const qstate *st, int32_
     }
     stats[ST_CHUNKS]++;
     stats[ST_TERMS] += t;
+    out->n = out->dense = 0;
     if (!any) return 0;
+    int64_t left = x->n - slot0; /* filled slots in this chunk */
+    if (ix->soa) { /* l1/l2: many survivors are checked from a mask */
+        int nc = 0;
+        for (int b = 0; b < BLOCKS; b++) blk_store(out->mask + b * BLOCK_WORDS, acc[b]);
+        for (int w = 0; w < WORDS; w++) {
+            int64_t lo = 64 * (int64_t)w;
+            if (lo >= left) out->mask[w] = 0;
+            else if (left - lo < 64) out->mask[w] &= (1ull << (left - lo)) - 1;
+            nc += __builtin_popcountll(out->mask[w]);
+        }
+        if (nc >= DENSE_MIN) {
+            out->n = nc, out->dense = 1;
+            stats[ST_CANDIDATES] += nc;
+            return nc;
+        }
+    }
     int nc = 0;
     for (int b = 0; b < BLOCKS; b++) {
         if (!blk_any(acc[b])) continue;
         uint64_t w[BLOCK_WORDS];
         blk_store(w, acc[b]);
         for (int u = 0; u < BLOCK_WORDS; u++) {
-            uint64_t word = w[u];
             int base = b * 512 + u * 64;
-            while (word) {
-                cand[nc++] = base + __builtin_ctzll(word);
-                word &= word - 1;
-            }
+            for (uint64_t word = w[u]; word; word &= word - 1)
+                out->list[nc++] = base + __builtin_ctzll(word);
         }
     }
-    while (nc > 0 && slot0 + cand[nc - 1] >= x->n) nc--; /* past the filled part */
+    while (nc > 0 && out->list[nc - 1] >= left) nc--;
     const float *rows = x->data + slot0 * x->d;
     for (int i = 0; i < nc && i < PREFETCH_AHEAD; i++)
-        __builtin_prefetch(rows + (int64_t)cand[i] * x->d);
+        __builtin_prefetch(rows + (int64_t)out->list[i] * x->d);
+    out->n = nc;
     stats[ST_CANDIDATES] += nc;
     return nc;
 }
@@ -582,15 +616,78 @@ static inline int refresh_terms(const search_ctx *x, qstate *st, int64_t *stats)
     return 0;
 }
 
-/* Exact distances of the candidates of chunk c (ascending offsets in cand); the better ones
- * enter the top-k list. When the bound tightens with many candidates left (a loose first
- * bound, or many points tied at the k-th distance), the rest of the chunk is filtered again
- * with the tighter bound, into `spare` (a buffer of CHUNK). */
-static void check_candidates(const search_ctx *x, int64_t c, qstate *st, int32_t *cand, int nc,
-                             int32_t *spare, int64_t *stats) {
+/* L1/L2 exact distances of 16 consecutive slots from the structure-of-arrays copy
+ * (col: dimension 0 of the 16, row stride CHUNK), summed in the reference order; returns 0
+ * early once all 16 are known to be >= bound. */
+static inline int dense_group(const float *q, const float *col, int d, int metric, float bound,
+                              float *acc) {
+#if defined(__AVX512F__)
+    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
+    const __m512 vb = _mm512_set1_ps(bound);
+    __m512 a = _mm512_setzero_ps();
+    for (int j = 0; j < d; j++) {
+        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(col + (size_t)j * CHUNK));
+        a = _mm512_add_ps(a, metric == METRIC_L1 ? _mm512_and_ps(e, absmask) : _mm512_mul_ps(e, e));
+        if ((j & 3) == 3 && !_mm512_cmp_ps_mask(a, vb, _CMP_LT_OQ)) return 0;
+    }
+    _mm512_storeu_ps(acc, a);
+#else
+    for (int u = 0; u < 16; u++) acc[u] = 0.0f;
+    for (int j = 0; j < d; j++) {
+        const float *c = col + (size_t)j * CHUNK;
+        for (int u = 0; u < 16; u++) {
+            float e = q[j] - c[u];
+            if (metric == METRIC_L1) {
+                acc[u] = acc[u] + fabsf(e);
+            } else {
+                float e2 = e * e;
+                acc[u] = acc[u] + e2;
+            }
+        }
+        if ((j & 3) == 3) {
+            int below = 0;
+            for (int u = 0; u < 16; u++) below |= acc[u] < bound;
+            if (!below) return 0;
+        }
+    }
+#endif
+    return 1;
+}
+
+/* Exact distances, 16 slots at a time, of the survivors in mask at offsets >= from. */
+static void check_dense(const search_ctx *x, int64_t c, qstate *st, const uint64_t *mask,
+                        int from, int64_t *stats) {
+    const float *soa = x->ix->soa + (size_t)c * x->d * CHUNK;
+    float acc[16];
+    for (int g = from / 16; g < CHUNK / 16; g++) {
+        unsigned bits = (unsigned)(mask[g >> 2] >> (16 * (g & 3))) & 0xFFFFu;
+        if (16 * g < from) bits &= ~0u << (from - 16 * g);
+        if (!bits || !dense_group(st->q, soa + 16 * g, x->d, x->metric, st->bound, acc))
+            continue;
+        for (; bits; bits &= bits - 1) {
+            int u = __builtin_ctz(bits);
+            if (acc[u] < st->bound) {
+                push(st, x->k, acc[u], c * CHUNK + 16 * g + u);
+                stats[ST_PUSHES]++;
+            }
+        }
+    }
+}
+
+/* Exact distances of the survivors *sv of chunk c, in increasing slot order; the better
+ * ones enter the top-k list. A list is checked one by one (rows prefetched ahead); when the
+ * bound tightens with many left (a loose first bound, or many points tied at the k-th
+ * distance) the rest of the chunk is filtered again, into *spare. */
+static void check_chunk(const search_ctx *x, int64_t c, qstate *st, survivors *sv,
+                        survivors *spare, int64_t *stats) {
+    if (sv->dense) {
+        check_dense(x, c, st, sv->mask, 0, stats);
+        return;
+    }
     int64_t slot0 = c * CHUNK;
     const float *rows = x->data + slot0 * x->d;
-    int32_t *base = cand; /* the buffer that holds the current list */
+    const int32_t *cand = sv->list;
+    int nc = sv->n;
     for (int i = 0; i < nc; i++) {
         if (i + PREFETCH_AHEAD < nc)
             __builtin_prefetch(rows + (int64_t)cand[i + PREFETCH_AHEAD] * x->d);
@@ -599,17 +696,22 @@ static void check_candidates(const search_ctx *x, int64_t c, qstate *st, int32_t
         if (!(dist < st->bound)) continue;
         push(st, x->k, dist, slot0 + cand[i]);
         stats[ST_PUSHES]++;
-        if (st->dirty && (nc - i > REFILTER_MIN || !(st->bound > 0.0f))) {
-            int rebuilt = refresh_terms(x, st, stats);
-            if (st->done) return;
-            if (!rebuilt || st->nterms == 0) continue; /* the filter would not change */
-            stats[ST_REFILTERS]++;
-            int done_to = cand[i], n2 = filter_chunk(x, c, st, spare, stats), first = 0;
-            while (first < n2 && spare[first] <= done_to) first++;
-            int32_t *old = base; /* finished with: free for the next re-filter */
-            base = spare, cand = spare + first, nc = n2 - first, i = -1;
-            spare = old;
+        if (!st->dirty || (nc - i <= REFILTER_MIN && st->bound > 0.0f)) continue;
+        int rebuilt = refresh_terms(x, st, stats);
+        if (st->done) return;
+        if (!rebuilt || st->nterms == 0) continue; /* the filter would not change */
+        stats[ST_REFILTERS]++;
+        int done_to = cand[i];
+        filter_chunk(x, c, st, spare, stats);
+        if (spare->dense) {
+            check_dense(x, c, st, spare->mask, done_to + 1, stats);
+            return;
         }
+        survivors *t = sv; /* continue with the new list; the old one becomes the spare */
+        sv = spare, spare = t;
+        int first = 0;
+        while (first < sv->n && sv->list[first] <= done_to) first++;
+        cand = sv->list + first, nc = sv->n - first, i = -1;
     }
 }
 
@@ -693,7 +795,6 @@ static float sample_bound(const search_ctx *x, const float *q, float *top) {
  * wait until the next query has been filtered, so that their rows arrive meanwhile. */
 static void search_task(void *arg, int64_t task) {
     search_ctx *x = (search_ctx *)arg;
-    const knn_index *ix = x->ix;
     int64_t q0 = task * x->block;
     int64_t q1 = q0 + x->block < x->B ? q0 + x->block : x->B;
     int nq = (int)(q1 - q0), d = x->d, k = x->k, nside = 2 * d;
@@ -706,8 +807,8 @@ static void search_task(void *arg, int64_t task) {
     int16_t *tpos = (int16_t *)malloc(sizeof(int16_t) * nq * nside);
     float *tsel = (float *)malloc(sizeof(float) * nq * nside);
     float *top = (float *)malloc(sizeof(float) * k);
-    int32_t *cand = (int32_t *)malloc(sizeof(int32_t) * 3 * CHUNK);
-    if (!st || !off || !neg || !side || !code || !tpos || !tsel || !top || !cand) {
+    survivors *sv = (survivors *)malloc(sizeof(survivors) * 3); /* 2 in flight + spare */
+    if (!st || !off || !neg || !side || !code || !tpos || !tsel || !top || !sv) {
         __atomic_store_n(&x->status, -1, __ATOMIC_RELAXED);
         goto done;
     }
@@ -728,24 +829,19 @@ static void search_task(void *arg, int64_t task) {
     int64_t nchunks = (x->n + CHUNK - 1) / CHUNK;
     for (int pass = 0; pass < 2; pass++) {
         for (int64_t c = 0; c < nchunks; c++) {
-            qstate *pend = NULL; /* filtered, awaiting its exact checks */
-            int pend_nc = 0, buf = 0;
+            qstate *pend = NULL; /* filtered, awaiting its exact checks in sv[1 - buf] */
+            int buf = 0;
             for (int i = 0; i < nq; i++) {
                 qstate *s = &st[i];
                 if (s->done || (pass == 1 && !s->rescan)) continue;
                 refresh_terms(x, s, stats);
                 if (s->done) continue;
-                int nc = filter_chunk(x, c, s, cand + buf * CHUNK, stats);
-                if (pend)
-                    check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc,
-                                     cand + 2 * CHUNK, stats);
+                int nc = filter_chunk(x, c, s, &sv[buf], stats);
+                if (pend) check_chunk(x, c, pend, &sv[1 - buf], &sv[2], stats);
                 pend = nc > 0 ? s : NULL;
-                pend_nc = nc;
                 if (pend) buf = 1 - buf;
             }
-            if (pend)
-                check_candidates(x, c, pend, cand + (1 - buf) * CHUNK, pend_nc, cand + 2 * CHUNK,
-                                 stats);
+            if (pend) check_chunk(x, c, pend, &sv[1 - buf], &sv[2], stats);
         }
         /* Safety net: should a sample bound ever have been too tight (fewer than k found),
          * those queries rescan without pruning. The argument in retrieval.py rules it out. */
@@ -765,7 +861,7 @@ static void search_task(void *arg, int64_t task) {
         for (int i = 0; i < ST_N; i++) __atomic_fetch_add(&x->stats[i], stats[i], __ATOMIC_RELAXED);
 done:
     free(st), free(off), free(neg), free(side), free(code), free(tpos), free(tsel), free(top);
-    free(cand);
+    free(sv);
 }
 
 /* Exact k nearest neighbours of the B queries Q [B][d] among slots 0..n-1 (n >= k):

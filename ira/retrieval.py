@@ -107,7 +107,7 @@ BACKENDS: tuple[str, ...] = ("auto", "native", "torch")
 _METRIC_CODE = {"linf": 0, "l1": 1, "l2": 2}
 
 _SOURCE = Path(__file__).with_name("_knn.c")
-_ABI = 6  # must match KNN_ABI in _knn.c
+_ABI = 7  # must match KNN_ABI in _knn.c
 _MAX_NATIVE_DIM = 64  # the kernel's per-query term buffer holds 2 * 64 terms
 _SAMPLE_SIZE = 2048  # strided sample for the initial bound on the k-th distance
 _QUERY_BLOCK = 64  # queries per work item; each block streams the bitmaps once
@@ -346,7 +346,7 @@ class _IndexStruct(ctypes.Structure):
         ("capacity", ctypes.c_int64), ("d", ctypes.c_int32), ("nbmax", ctypes.c_int32),
         ("bounds", ctypes.c_void_p), ("nb", ctypes.c_void_p), ("sel", ctypes.c_void_p),
         ("bits", ctypes.c_void_p), ("codes", ctypes.c_void_p), ("m", ctypes.c_int32),
-        ("sample_n", ctypes.c_int64), ("sample", ctypes.c_void_p),
+        ("sample_n", ctypes.c_int64), ("sample", ctypes.c_void_p), ("soa", ctypes.c_void_p),
     ]
 
 
@@ -472,6 +472,9 @@ class KNNIndex:
         if getattr(self, "_bits", None) is None or self._bits.numel() != words:
             self._bits = torch.zeros(words, dtype=torch.int64)
             self._codes = torch.zeros(buf.capacity, d, dtype=torch.uint8)
+            # l1/l2: a copy of the data by dimension, for vectorised exact distances
+            self._soa = None if self.metric == "linf" else torch.zeros(
+                -(-buf.capacity // chunk) * d * chunk)
         else:
             self._bits.zero_()
             self._codes.zero_()
@@ -496,7 +499,8 @@ class KNNIndex:
         self._struct = _IndexStruct(
             capacity=buf.capacity, d=d, nbmax=nbmax, bounds=bounds.data_ptr(),
             nb=nb.data_ptr(), sel=sel.data_ptr(), bits=self._bits.data_ptr(),
-            codes=self._codes.data_ptr(), m=m, sample_n=n, sample=self._sample.data_ptr())
+            codes=self._codes.data_ptr(), m=m, sample_n=n, sample=self._sample.data_ptr(),
+            soa=None if self._soa is None else self._soa.data_ptr())
         bad = self._lib.knn_build(ctypes.byref(self._struct), buf.data.data_ptr(), n,
                                   torch.get_num_threads())
         self._built_count = buf.count

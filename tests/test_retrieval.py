@@ -63,6 +63,17 @@ def numpy_knn(data: np.ndarray, queries: np.ndarray, k: int, metric: str):
     return (np.sqrt(dist) if metric == "l2" else dist), order
 
 
+def reference(data: torch.Tensor, queries: torch.Tensor, k: int, metric: str = "linf") -> KNNResult:
+    """brute_force_knn on one thread: many small torch ops, which a second thread only slows
+    down (and spins for) on a busy machine; the engine under test keeps its threads."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return brute_force_knn(data, queries, k, metric)  # type: ignore[arg-type]
+    finally:
+        torch.set_num_threads(threads)
+
+
 def assert_identical(res: KNNResult, ref: KNNResult) -> None:
     assert res.distances.dtype == torch.float32 and res.slots.dtype == torch.int64
     assert torch.equal(res.distances, ref.distances)
@@ -159,7 +170,7 @@ def test_native_matches_brute_force(d, kind, metric, seed, data):
         outside = torch.rand(2, d, generator=gen) * 3 - 1.5  # queries may leave [-1, 1]
         queries = torch.cat([make_actions(kind, 6, d, gen), outside])
         res = index.search(queries, k)
-        ref = brute_force_knn(buf.actions, queries, k, metric)
+        ref = reference(buf.actions, queries, k, metric)
         assert_identical(res, ref)
         if metric != "linf":
             assert_same_up_to_ties(res, ref)
@@ -173,7 +184,7 @@ def test_native_exact_on_large_buffers(kind, d, n, b):
     gen = torch.Generator().manual_seed(99)
     buf.add(make_actions(kind, 1, d, gen))  # evicts the oldest
     q = make_actions(kind, b, d, gen)
-    assert_identical(index.search(q, 10), brute_force_knn(buf.actions, q, 10))
+    assert_identical(index.search(q, 10), reference(buf.actions, q, 10))
 
 
 @pytest.mark.parametrize("metric", retrieval.METRICS)
@@ -181,13 +192,13 @@ def test_native_reproduces_l1_l2_bit_for_bit(metric):
     buf = filled_buffer("uniform", 20_000, 13, seed=5)
     q = make_actions("uniform", 64, 13, torch.Generator().manual_seed(6))
     assert_identical(KNNIndex(buf, metric=metric).search(q, 25),
-                     brute_force_knn(buf.actions, q, 25, metric))
+                     reference(buf.actions, q, 25, metric))
 
 
 def test_large_k_and_threads():
     buf = filled_buffer("grid", 30_000, 4, seed=3)
     q = make_actions("grid", 40, 4, torch.Generator().manual_seed(4))
-    ref = brute_force_knn(buf.actions, q, 300)
+    ref = reference(buf.actions, q, 300)
     threads = torch.get_num_threads()
     try:
         for t in (1, 2):
@@ -210,7 +221,7 @@ def test_heavy_candidate_lists(kind, d, n, k, metric):
     gen = torch.Generator().manual_seed(2)
     q = torch.cat([make_actions(kind, 16, d, gen), torch.rand(8, d, generator=gen) * 3 - 1.5])
     index.search_stats(reset=True)
-    assert_identical(index.search(q, k), brute_force_knn(buf.actions, q, k, metric))
+    assert_identical(index.search(q, k), reference(buf.actions, q, k, metric))
     if metric == "linf":
         assert index.search_stats()["refilters"] > 0
 
@@ -223,7 +234,7 @@ def test_safety_net_rescan_is_exact(metric):
     index = KNNIndex(buf, metric=metric)
     index._test_flags = 1
     index.search_stats(reset=True)
-    assert_identical(index.search(q, 10), brute_force_knn(buf.actions, q, 10, metric))
+    assert_identical(index.search(q, 10), reference(buf.actions, q, 10, metric))
     assert index.search_stats()["fallbacks"] > 0
 
 
@@ -253,7 +264,7 @@ def test_saturated_one_dimensional_atoms():
     buf = ActionBuffer(50_000, 1)
     buf.add(make_actions("saturated", 50_000, 1, gen))
     q = torch.tensor([[1.0], [0.99999], [-1.0], [0.95], [2.0]])
-    assert_identical(KNNIndex(buf).search(q, 10), brute_force_knn(buf.actions, q, 10))
+    assert_identical(KNNIndex(buf).search(q, 10), reference(buf.actions, q, 10))
 
 
 # --------------------------------------------------------------------------- FIFO upkeep
@@ -272,7 +283,7 @@ def test_rolling_buffer_forgets_evicted_actions():
     for m in (1, 7, 256, 300, 436):  # one full turnover in batches of mixed sizes
         buf.add(make_actions("uniform", m, 4, gen))
         res = index.search(special, 3)
-        assert_identical(res, brute_force_knn(buf.actions, special, 3))
+        assert_identical(res, reference(buf.actions, special, 3))
     assert res.distances[0, 0].item() > 0.0  # the special action has been evicted
 
 
@@ -284,7 +295,7 @@ def test_growing_buffer_with_rebuilds():
     for m in (11, 1, 500, 3000, 7000, 1, 12_000, 30_000, 1):
         buf.add(make_actions("saturated", m, 5, gen))
         q = make_actions("saturated", 8, 5, gen)
-        assert_identical(index.search(q, 10), brute_force_knn(buf.actions, q, 10))
+        assert_identical(index.search(q, 10), reference(buf.actions, q, 10))
 
 
 def test_rebuild_after_loading_a_checkpoint_gives_identical_results():
@@ -312,7 +323,7 @@ def test_queries_may_be_non_contiguous_and_empty():
     index = KNNIndex(buf)
     q = (torch.rand(3, 9) * 2 - 1).t()[:, :3]  # a strided view [9, 3]
     assert not q.is_contiguous()
-    assert_identical(index.search(q, 4), brute_force_knn(buf.actions, q.contiguous(), 4))
+    assert_identical(index.search(q, 4), reference(buf.actions, q.contiguous(), 4))
     empty = index.search(torch.zeros(0, 3), 4)
     assert empty.distances.shape == (0, 4) and empty.slots.shape == (0, 4)
 
@@ -393,6 +404,6 @@ def test_cuda_index_matches_cpu():
         index = KNNIndex(buf, metric=metric, device="cuda")
         buf.add(torch.zeros(3, 6))
         res = index.search(q.cuda(), 10)
-        ref = brute_force_knn(buf.actions, q, 10, metric)
+        ref = reference(buf.actions, q, 10, metric)
         assert torch.equal(res.slots.cpu(), ref.slots) if metric == "linf" else True
         assert_same_up_to_ties(KNNResult(res.distances.cpu(), res.slots.cpu()), ref)
