@@ -104,7 +104,7 @@ def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: in
     p = {"linf": float("inf"), "l1": 1.0, "l2": 2.0}[metric]
     brute = []
     exact = True
-    for r in range(bf_repeats):
+    for r in range(bf_repeats if n <= 200_000 else max(1, bf_repeats // 3)):
         q = query_sets[r % len(query_sets)]
         t0 = time.perf_counter()
         ref = brute_force_cdist(buf.actions, q, k, p)
@@ -136,7 +136,8 @@ def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: in
 def run(dims=(1, 2, 4, 6, 12, 21), sizes=(100_000, 200_000, 500_000), datasets=DATASETS,
         repeats: int = 50, bf_repeats: int = 3, k: int = 10, batch: int = 256,
         metric: str = "linf", seed: int = 0, verbose: bool = True) -> list[dict]:
-    """Benchmarks every (dataset, d, n); returns one row per configuration."""
+    """Benchmarks every (dataset, d, n); returns one row per configuration. Brute force is
+    timed bf_repeats times (a third as often for n > 2e5)."""
     rows = []
     for dataset in datasets:
         for d in dims:
@@ -148,14 +149,15 @@ def run(dims=(1, 2, 4, 6, 12, 21), sizes=(100_000, 200_000, 500_000), datasets=D
     return rows
 
 
-HEADER = ("| data set | d | n | ours median ms | ours p90 ms | ours min ms | "
+HEADER = ("| metric | data set | d | n | ours median ms | ours p90 ms | ours min ms | "
           "brute force median ms | brute min ms | speedup (medians) | exact | "
           "candidates/query | load |")
-RULE = "|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
+RULE = "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
 
 
 def format_row(row: dict) -> str:
-    return (f"| {row['dataset']} | {row['d']} | {row['n']:,} | {row['ours_median_ms']:.2f} | "
+    return (f"| {row['metric']} | {row['dataset']} | {row['d']} | {row['n']:,} | "
+            f"{row['ours_median_ms']:.2f} | "
             f"{row['ours_p90_ms']:.2f} | {row['ours_min_ms']:.2f} | "
             f"{row['brute_median_ms']:.0f} | {row['brute_min_ms']:.0f} | "
             f"{row['speedup']:.0f}x | {'yes' if row['exact'] else 'NO'} | "
@@ -200,6 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--k", type=int, default=10, help="neighbours per query")
     parser.add_argument("--batch", type=int, default=256, help="queries per search")
     parser.add_argument("--metric", default="linf", choices=("linf", "l1", "l2"))
+    parser.add_argument("--extra-metrics", default="", help="also these metrics (e.g. l1,l2), "
+                        "on --extra-dims x --extra-sizes only")
+    parser.add_argument("--extra-dims", default="6,21")
+    parser.add_argument("--extra-sizes", default="2e5")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -212,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     rows = run(_ints(args.dims), _ints(args.sizes), args.datasets.split(","), args.repeats,
                args.bf_repeats, args.k, args.batch, args.metric, args.seed)
+    for metric in filter(None, args.extra_metrics.split(",")):
+        rows += run(_ints(args.extra_dims), _ints(args.extra_sizes), args.datasets.split(","),
+                    args.repeats, args.bf_repeats, args.k, args.batch, metric, args.seed)
     after = machine_info()
     report = {"command": command, "machine": before, "uptime_after": after.get("uptime"),
               "wall_s": round(time.time() - t0, 1), "rows": rows}
@@ -221,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.md:
         args.md.parent.mkdir(parents=True, exist_ok=True)
         args.md.write_text(
-            f"# Retrieval benchmark ({args.metric}, k={args.k}, batch={args.batch})\n\n"
+            f"# Retrieval benchmark (k={args.k}, batch={args.batch})\n\n"
             f"Command: `{command}`\n\n"
             f"Machine: {before.get('cpu')}, {before['cpus']} CPUs, torch {before['torch']}, "
             f"{before['threads']} threads.\n\n"
