@@ -48,10 +48,16 @@ Search: t starts as the k-th smallest exact distance from q to a strided sample 
 distance <= t are accepted until k are found) and then is the current k-th distance, accepting
 only points strictly closer. Slots are scanned in increasing order, so among equal distances
 the smaller slot is found first and kept: that is the tie rule. The filter follows t as it
-shrinks. Nothing that could enter the k nearest is ever pruned, so the result is exact;
-a search that still ended with fewer than k (impossible by the argument above) would rescan
-without pruning. Queries are split into blocks that scan the chunks in step, so each chunk's
-bitmaps are reused from cache; blocks run on torch.get_num_threads() threads.
+shrinks (also in the middle of a chunk, when many candidates are left). Nothing that could
+enter the k nearest is ever pruned, so the result is exact; a search that still ended with
+fewer than k (impossible by the argument above) would rescan without pruning. Queries are
+split into blocks that scan the chunks in step, so each chunk's bitmaps are reused from
+cache; blocks run on torch.get_num_threads() threads.
+
+L1 and L2 use the same filter, which is much weaker for them (the L1 ball of radius t is far
+smaller than the box |e_j| < t), so their survivors are often many: those are checked 16 at
+a time with AVX-512 from a by-dimension copy of the buffer that the index keeps for these
+metrics. They are exact but, at high d, an order of magnitude slower than L-inf.
 
 Why this is fast: L-inf is a conjunction over dimensions, and explored actions are often
 saturated and clustered, which trees handle badly in high dimension (no single split
