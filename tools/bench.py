@@ -176,9 +176,11 @@ def main() -> None:
     for task in SIZES:
         if (task, "ira") in by and (task, "td3_d1") in by:
             i, t = by[(task, "ira")], by[(task, "td3_d1")]
-            print(f"{task}: IRA / TD3(d=1) time {i['ms'] / t['ms']:.2f}x, FLOPs "
-                  f"{i['gflop'] / t['gflop']:.2f}x; IRA / TD3(d=2) time "
-                  f"{i['ms'] / by[(task, 'td3_d2')]['ms']:.2f}x")
+            line = (f"{task}: IRA / TD3(d=1) time {i['ms'] / t['ms']:.2f}x, FLOPs "
+                    f"{i['gflop'] / t['gflop']:.2f}x")
+            if (task, "td3_d2") in by:
+                line += f"; IRA / TD3(d=2) time {i['ms'] / by[(task, 'td3_d2')]['ms']:.2f}x"
+            print(line)
     result = {"command": " ".join(["python", *sys.argv]), "matmul_gflops": tput,
               "threads": torch.get_num_threads(), "machine": platform.processor() or
               platform.machine(), "load": os.getloadavg(), "rows": rows}

@@ -32,7 +32,8 @@ if kind == "replay":
     need = buf.nbytes
 else:
     buf = ActionBuffer(n, act)
-    buf.add(torch.rand(n, act) * 2 - 1)
+    for i in range(0, n, 10_000):  # in chunks, so that no big temporary counts in the peak
+        buf.add(torch.rand(min(10_000, n - i), act) * 2 - 1)
     need = 4 * n * act
     if kind == "action+index":
         from ira.retrieval import KNNIndex
