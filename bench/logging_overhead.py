@@ -1,14 +1,16 @@
 r"""Logging overhead: training wall time with every sink on vs off, interleaved.
 
-  python bench/logging_overhead.py --pairs=2 --num_steps=10000 --out=bench/logging.json
+  python bench/logging_overhead.py --pairs=2 --concurrent --num_steps=10000 \
+      --out=bench/logging_concurrent.json
 
 Each run is a fresh process training the default config (configs/cheetah.py: IRA on
 cheetah-run, default logging settings) for --num_steps steps, learning from step
 --start_steps on. "on" is the default logging (console, metrics files, Rerun, MCAP, the
 3D scene, rendering, probes); "off" turns Rerun and MCAP off, which also turns off the
 rendering, the scene and the probes, since nothing would store them (the console and the
-metrics files stay: the loop always has them). Runs alternate on/off, off/on, ... so that
-machine noise (a background run may hold a core) hits both alike.
+metrics files stay: the loop always has them). With --concurrent each pair's two runs go at
+the same time on one core each, so machine noise hits both alike; without it they run one
+after the other, alternating on/off, off/on, ...
 
 Reported per run: the Trainer's wall time, and inside the "on" runs, the seconds spent in
 each sink method, in rendering and in reading body poses (timed in place), so the overhead
@@ -34,7 +36,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def child(mode: str, workdir: str, num_steps: int, start_steps: int, threads: int) -> dict:
+def child(mode: str, workdir: str, num_steps: int, start_steps: int, threads: int,
+          algorithm: str) -> dict:
     import torch
 
     import ira  # noqa: F401  (MUJOCO_GL default before dm_control)
@@ -44,7 +47,7 @@ def child(mode: str, workdir: str, num_steps: int, start_steps: int, threads: in
 
     if threads > 0:
         torch.set_num_threads(threads)
-    c = cheetah.get_config()
+    c = cheetah.get_config(algorithm)
     c.num_steps, c.start_steps = num_steps, start_steps
     c.logging.progress = False
     if mode == "off":
@@ -105,16 +108,40 @@ def child(mode: str, workdir: str, num_steps: int, start_steps: int, threads: in
             "frames": frames[0], "evaluations": len(trainer.state.evals), "files": files}
 
 
-def run_child(mode: str, args) -> dict:
-    with tempfile.TemporaryDirectory(prefix=f"bench-logging-{mode}-") as workdir:
-        out = subprocess.run(
-            [sys.executable, __file__, f"--child={mode}", f"--workdir={workdir}",
-             f"--num_steps={args.num_steps}", f"--start_steps={args.start_steps}",
-             f"--threads={args.threads}"],
-            capture_output=True, text=True, cwd=ROOT)
-        if out.returncode != 0:
-            raise SystemExit(f"error: the {mode} run failed: {out.stderr.strip()[-2000:]}")
-        return json.loads(out.stdout.strip().splitlines()[-1])
+def start_child(mode: str, args, workdir: str) -> subprocess.Popen:
+    # One rasterizer thread, so that a concurrent "off" run keeps its core while "on" renders.
+    env = dict(os.environ, LP_NUM_THREADS="1") if args.concurrent else None
+    return subprocess.Popen(
+        [sys.executable, __file__, f"--child={mode}", f"--workdir={workdir}",
+         f"--num_steps={args.num_steps}", f"--start_steps={args.start_steps}",
+         f"--threads={args.threads}", f"--algorithm={args.algorithm}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+
+
+def finish_child(mode: str, proc: subprocess.Popen) -> dict:
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise SystemExit(f"error: the {mode} run failed: {err.strip()[-2000:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_pair(i: int, args) -> dict:
+    """One on/off pair: one after the other (order alternating with i), or both at once."""
+    order = ("on", "off") if i % 2 == 0 else ("off", "on")
+    pair = {}
+    with tempfile.TemporaryDirectory(prefix="bench-logging-") as tmp:
+        dirs = {m: os.path.join(tmp, m) for m in order}
+        for d in dirs.values():
+            os.makedirs(d)
+        if args.concurrent:
+            procs = {m: start_child(m, args, dirs[m]) for m in order}
+            pair = {m: finish_child(m, procs[m]) for m in order}
+        else:
+            for m in order:
+                pair[m] = finish_child(m, start_child(m, args, dirs[m]))
+    for m in order:
+        print(f"pair {i} {m}: {pair[m]['wall_s']:.1f} s", file=sys.stderr, flush=True)
+    return pair
 
 
 def sizes(on_runs: list[dict], num_steps: int, checkpoint_every: int = 50_000) -> dict:
@@ -144,22 +171,19 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads per run (0: torch's default); 1 keeps a run on one "
                         "core, as tools/sweep.py does, and out of a background run's way")
+    p.add_argument("--algorithm", default="ira", help="configs/cheetah.py's algorithm")
+    p.add_argument("--concurrent", action="store_true",
+                   help="run each pair's on and off runs at the same time (one core each), "
+                        "so that machine noise hits both alike")
     p.add_argument("--out", default=None, help="write the results here (JSON)")
     p.add_argument("--child", choices=("on", "off"), help=argparse.SUPPRESS)
     p.add_argument("--workdir", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         print(json.dumps(child(args.child, args.workdir, args.num_steps, args.start_steps,
-                               args.threads)))
+                               args.threads, args.algorithm)))
         return
-    runs = []
-    for i in range(args.pairs):
-        order = ("on", "off") if i % 2 == 0 else ("off", "on")
-        pair = {}
-        for mode in order:
-            pair[mode] = run_child(mode, args)
-            print(f"pair {i} {mode}: {pair[mode]['wall_s']:.1f} s", file=sys.stderr, flush=True)
-        runs.append(pair)
+    runs = [run_pair(i, args) for i in range(args.pairs)]
     ratios = [r["on"]["wall_s"] / r["off"]["wall_s"] for r in runs]
     accounted = []
     for r in runs:
@@ -170,8 +194,9 @@ def main() -> None:
         "command": "python " + " ".join([os.path.relpath(__file__, ROOT), *sys.argv[1:]]),
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, load average at the end "
                    f"{os.getloadavg()[0]:.2f}",
-        "config": "configs/cheetah.py (IRA, cheetah-run), default logging; "
-                  f"num_steps={args.num_steps}, start_steps={args.start_steps}, torch threads "
+        "config": f"configs/cheetah.py:{args.algorithm} (cheetah-run), default logging; "
+                  f"concurrent pairs: {args.concurrent}; num_steps={args.num_steps}, "
+                  f"start_steps={args.start_steps}, torch threads "
                   f"{args.threads}",
         "wall_ratio_on_over_off": ratios,
         "wall_ratio_median": statistics.median(ratios),
