@@ -37,7 +37,8 @@ def test_report_tables_and_plots(tmp_path):
         fake_run(root, "walker-walk", "ira", seed, [100, 150, 200, 250])
     out = tmp_path / "report"
     p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
-                        "--reps", "200"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--reps", "200", "--at", "20000,40000,90000"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     table = (out / "table.md").read_text()
     # cheetah: ira scores (50+60)/2, (50+62)/2, (50+64)/2 -> mean 56, std sqrt(2/3)
@@ -48,6 +49,11 @@ def test_report_tables_and_plots(tmp_path):
     for name in ("aggregates.png", "curves_cheetah-run.png", "curves_walker-walk.png",
                  "overestimation.png", "runtime.md", "aggregates.md", "table.csv"):
         assert (out / name).stat().st_size > 0, name
+    at = (out / "at_frames.md").read_text()
+    # ira on cheetah at 40k frames: 60, 62, 64 -> 62 +- 1.6; td3 at 20k: 20 for every seed
+    assert "| cheetah-run | 40,000 | 62.0 +- 1.6 (n=3) | 41.0 +- 0.8 (n=3) |" in at
+    assert "| walker-walk | 20,000 | 150.0 +- 0.0 (n=3) | 200.0 +- 0.0 (n=3) |" in at
+    assert "90,000" not in at  # no run reached it
     runtime = (out / "runtime.md").read_text()
     assert "| ira | 0.28 +- 0.00 | 6 |" in runtime  # 40 s per 40k frames -> 1000 s / 1M
 

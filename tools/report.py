@@ -14,6 +14,8 @@ groups them by task (domain-task) and method (the run directory's parent name, e
 - curves_<task>.png: evaluation return against simulator frames, mean with a half-std band
   over seeds (as in the paper), with published results from results/anchors overlaid at
   matching frames and labelled as other implementations;
+- at_frames.md: per task, the evaluation return at fixed simulator frames (--at), mean +-
+  std over the seeds that reached them;
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
 - overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
   and its discounted Monte-Carlo return over training, per method.
@@ -129,6 +131,25 @@ def score_table(groups) -> tuple[list[str], list[list[str]], dict[str, float]]:
     avg = {m: float(np.mean(v)) for m, v in normalised.items()}
     rows.append(["Avg (normalized)"] + [f"{avg[m]:.1f}" if m in avg else "-" for m in methods])
     return ["task", *methods], rows, avg
+
+
+def at_frames_table(groups, frames: list[int]) -> tuple[list[str], list[list[str]]]:
+    """Mean +- std over seeds of the evaluation return at exactly these simulator frames
+    (runs without an evaluation there are left out; n says how many seeds count)."""
+    methods = sorted({m for t in groups.values() for m in t})
+    header = ["task", "frames", *methods]
+    rows = []
+    for task in sorted(groups):
+        for f in frames:
+            row = [task, f"{f:,}"]
+            for m in methods:
+                vals = [float(r.returns[r.frames == f][0]) for r in groups[task].get(m, [])
+                        if np.any(r.frames == f)]
+                row.append(f"{np.mean(vals):.1f} +- {np.std(vals):.1f} (n={len(vals)})"
+                           if vals else "-")
+            if any(c != "-" for c in row[2:]):
+                rows.append(row)
+    return header, rows
 
 
 def markdown(header: list[str], rows: list[list[str]]) -> str:
@@ -294,6 +315,8 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=None,
                    help="ignore evaluations after this many simulator frames")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--at", default="100000,250000,500000,1000000",
+                   help="simulator frames for at_frames.md (evaluation return at each)")
     p.add_argument("--no_anchors", action="store_true")
     a = p.parse_args()
     runs = find_runs(a.roots, a.frames)
@@ -308,6 +331,13 @@ def main() -> None:
     with open(os.path.join(a.out, "table.csv"), "w", newline="") as f:
         csv.writer(f).writerows([header, *rows])
     print(table)
+
+    ah, ar = at_frames_table(groups, [int(float(x)) for x in a.at.split(",") if x])
+    at_text = markdown(ah, ar)
+    with open(os.path.join(a.out, "at_frames.md"), "w") as f:
+        f.write("Evaluation return (mean of 10 episodes) at these simulator frames; mean +- "
+                "std over seeds.\n\n" + at_text)
+    print(at_text)
 
     point, ci = aggregates(groups, a.reps)
     if point:
