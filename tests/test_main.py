@@ -72,6 +72,8 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     (["--config=configs/cheetah.py", "--config.ira.k=1"], "ira.k must be >= 2"),
     (["--config=configs/cheetah.py", "--workdir=/etc/hostname/run"], "pass a writable --workdir"),
     (["--config=configs/nope.py"], "nope.py"),
+    pytest.param(["--config=configs/cheetah.py", "--device=cuda"], "pass --device=cpu",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="has CUDA")),
 ])
 def test_bad_input_is_one_line_and_nonzero(args, match):
     proc = run_binary(args, timeout=120)
@@ -93,3 +95,15 @@ def test_fresh_moves_old_files_aside(td3_run, tmp_path):
     moved = [d for d in os.listdir(workdir) if d.startswith("previous-")]
     assert len(moved) == 1 and (workdir / moved[0] / "evals.jsonl").exists()
     assert len(read_jsonl(workdir / "evals.jsonl")) == 2
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_ira_trains_on_cuda(tmp_path):
+    """The CUDA path end to end: networks, buffers' samples and retrieval on the GPU."""
+    proc = run_binary(["--config=configs/cheetah.py:ira", f"--workdir={tmp_path}", "--seed=0",
+                       "--device=cuda", *flag_overrides()])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    evals = read_jsonl(tmp_path / "evals.jsonl")
+    assert [e["step"] for e in evals] == [100, 200, 300]
+    assert all(abs(e["eval/return"]) < 1e6 for e in evals)
+    assert json.loads((tmp_path / "meta.json").read_text())["device"].startswith("cuda")

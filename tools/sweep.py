@@ -135,7 +135,7 @@ def main() -> None:
                    help="name:key=value,key=value config overrides (repeatable)")
     p.add_argument("--parallel", type=int, default=2,
                    help="runs at once (2 on a 2-core machine, one thread each: see "
-                   "bench/sweep_parallel.md)")
+                   "bench/README.md, runs in parallel)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per run")
     p.add_argument("--nice", type=int, default=0, help="niceness of the runs")
     p.add_argument("--dry_run", action="store_true", help="print the commands only")
