@@ -54,6 +54,9 @@ def test_report_tables_and_plots(tmp_path):
     assert "| cheetah-run | 40,000 | 62.0 +- 1.6 (n=3) | 41.0 +- 0.8 (n=3) |" in at
     assert "| walker-walk | 20,000 | 150.0 +- 0.0 (n=3) | 200.0 +- 0.0 (n=3) |" in at
     assert "90,000" not in at  # no run reached it
+    anchors = (out / "anchors_at_frames.md").read_text()
+    # SAC[h] on cheetah-run: 310.1 at 100k frames, 594.5 at 500k (results/anchors)
+    assert "| cheetah-run | SAC[h] | - | - | - |" in anchors  # all three frames below 100k
     runtime = (out / "runtime.md").read_text()
     assert "| ira | 0.28 +- 0.00 | 6 |" in runtime  # 40 s per 40k frames -> 1000 s / 1M
 
@@ -87,3 +90,14 @@ def test_sweep_rejects_unknown_task(tmp_path, bad):
                         "--dry_run"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "unknown task" in p.stderr
     assert not os.listdir(tmp_path)
+
+
+def test_anchors_at_frames_interpolates_between_published_frames():
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    import report
+
+    header, rows = report.anchors_at_table({"cheetah-run": {}}, [100_000, 300_000, 2_000_000])
+    sac = next(r for r in rows if r[1] == "SAC[h]")
+    # published: 310.1 at 100k and 594.5 at 500k frames -> exact, halfway (452.3), outside
+    assert sac == ["cheetah-run", "SAC[h]", "310", "~452", "-"]
+    assert header[2:] == ["100,000", "300,000", "2,000,000"]

@@ -16,6 +16,8 @@ groups them by task (domain-task) and method (the run directory's parent name, e
   matching frames and labelled as other implementations;
 - at_frames.md: per task, the evaluation return at fixed simulator frames (--at), mean +-
   std over the seeds that reached them;
+- anchors_at_frames.md: the published results at those frames (interpolated between
+  published frames where needed, and marked so);
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
 - overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
   and its discounted Monte-Carlo return over training, per method.
@@ -221,6 +223,27 @@ def load_anchors(task: str) -> dict[str, list[tuple[float, float]]]:
     return out
 
 
+def anchors_at_table(groups, frames: list[int]) -> tuple[list[str], list[list[str]]]:
+    """Published results at these frames: the value itself where one was published there,
+    else linearly interpolated between the nearest published frames around it (marked "~");
+    "-" outside the published range."""
+    header = ["task", "published (other implementations)", *[f"{f:,}" for f in frames]]
+    rows = []
+    for task in sorted(groups):
+        for alg, pts in sorted(load_anchors(task).items()):
+            xs, ys = zip(*sorted(pts))
+            row = [task, alg]
+            for f in frames:
+                if f in xs:
+                    row.append(f"{ys[xs.index(f)]:.0f}")
+                elif xs[0] < f < xs[-1]:
+                    row.append(f"~{np.interp(f, xs, ys):.0f}")
+                else:
+                    row.append("-")
+            rows.append(row)
+    return header, rows
+
+
 def mean_curve(runs: list[Run]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean and std over seeds on the frames every run has: ([T], [T], [T])."""
     n = min(len(r.frames) for r in runs)
@@ -338,6 +361,12 @@ def main() -> None:
         f.write("Evaluation return (mean of 10 episodes) at these simulator frames; mean +- "
                 "std over seeds.\n\n" + at_text)
     print(at_text)
+    if not a.no_anchors:
+        nh, nr = anchors_at_table(groups, [int(float(x)) for x in a.at.split(",") if x])
+        with open(os.path.join(a.out, "anchors_at_frames.md"), "w") as f:
+            f.write("Published results of other implementations at the same frames (~: linear "
+                    "interpolation between the nearest published frames; a rough guide "
+                    "only).\n\n" + markdown(nh, nr))
 
     point, ci = aggregates(groups, a.reps)
     if point:
