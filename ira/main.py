@@ -171,8 +171,11 @@ def main(argv: list[str]) -> None:
         start_step = resume_state["run"]["step"] if resume_state is not None else 0
         logger, hooks = sinks.build(config, workdir, seed, start_step=start_step)
         write_json(os.path.join(workdir, "config.json"), config.to_dict())
-        write_json(os.path.join(workdir, "meta.json"),
-                   runinfo.metadata(seed=seed, device=str(device), workdir=workdir))
+        meta = runinfo.metadata(seed=seed, device=str(device), workdir=workdir)
+        if resume_state is not None:  # keep what the earlier starts of this run ran
+            meta["earlier_starts"] = runinfo.earlier_starts(os.path.join(workdir, "meta.json"),
+                                                            start_step)
+        write_json(os.path.join(workdir, "meta.json"), meta)
         trainer = Trainer(config, workdir, seed, device, logger, hooks, raw_config=raw_config)
         clock = trainer.clock()
         if resume_state is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -45,3 +46,18 @@ def metadata(**extra) -> dict:
         "packages": package_versions(),
         **extra,
     }
+
+
+def earlier_starts(meta_path: str, resumed_at_step: int) -> list[dict]:
+    """The previous meta.json's starts (its own and its `earlier_starts`), oldest first,
+    each with commit, command and start time, for the meta.json of a resumed run; the
+    newest gets `resumed_at_step` of the start that follows it."""
+    try:
+        with open(meta_path) as f:
+            old = json.load(f)
+    except (OSError, ValueError):
+        return []
+    starts = list(old.get("earlier_starts", []))
+    starts.append({k: old.get(k) for k in ("commit", "command", "started")})
+    starts[-1]["next_start_resumed_at_step"] = resumed_at_step
+    return starts

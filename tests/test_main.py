@@ -55,6 +55,10 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
                        "--seed=1", *flag_overrides(num_steps=500)])
     assert more.returncode == 0, more.stderr[-2000:]
     assert "resuming" in more.stderr and "from step 400" in more.stderr
+    meta = json.loads((workdir / "meta.json").read_text())
+    [first] = meta["earlier_starts"]  # the first start's provenance survives the resume
+    assert first["commit"] == meta["commit"] and first["next_start_resumed_at_step"] == 400
+    assert "--config.num_steps=400" in first["command"] and first["started"]
     evals = read_jsonl(workdir / "evals.jsonl")
     assert [e["step"] for e in evals] == [100, 200, 300, 400, 500]
     bad = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",
