@@ -35,11 +35,15 @@ def test_report_tables_and_plots(tmp_path):
         fake_run(root, "cheetah-run", "ira", seed, [10, 30, 50, 60 + 2 * seed])
         fake_run(root, "walker-walk", "td3", seed, [100, 200, 300, 300])
         fake_run(root, "walker-walk", "ira", seed, [100, 150, 200, 250])
+    fake_run(root, "cheetah-run", "ira", 9, [10, 20])  # in progress: left out below
     out = tmp_path / "report"
     p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
-                        "--reps", "200", "--at", "20000,40000,90000"], cwd=ROOT,
+                        "--reps", "200", "--at", "20000,40000,90000", "--min_frames=40000"],
+                       cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
+    listed = (out / "runs.md").read_text()
+    assert "ira/seed9`: 20,000 frames so far" in listed and listed.count("40,000 frames,") == 12
     table = (out / "table.md").read_text()
     # cheetah: ira scores (50+60)/2, (50+62)/2, (50+64)/2 -> mean 56, std sqrt(2/3)
     assert "56.0 +- 0.8 (n=3) **" in table

@@ -21,7 +21,8 @@ groups them by task (domain-task) and method (the run directory's parent name, e
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
 - overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
   and its discounted Monte-Carlo return over training, per method.
-`--frames` cuts every run at a frame budget, so runs of different lengths compare fairly.
+`--frames` cuts every run at a frame budget, so runs of different lengths compare fairly;
+`--min_frames` leaves out runs still in progress (runs.md lists what was used and left out).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import csv
 import dataclasses
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -70,7 +72,10 @@ def _read_jsonl(path: str) -> list[dict]:
     return rows
 
 
-def find_runs(roots: list[str], max_frames: int | None = None) -> list[Run]:
+def find_runs(roots: list[str], max_frames: int | None = None,
+              min_frames: int | None = None, skipped: list | None = None) -> list[Run]:
+    """Runs below `roots`, cut at `max_frames`; runs that have not reached `min_frames` are
+    left out (and appended to `skipped` as (path, frames reached))."""
     runs = []
     for root in roots:
         if not os.path.isdir(root):
@@ -86,6 +91,10 @@ def find_runs(roots: list[str], max_frames: int | None = None) -> list[Run]:
             if max_frames is not None:
                 rows = [r for r in rows if r["frame"] <= max_frames]
             if not rows:
+                continue
+            if min_frames is not None and rows[-1]["frame"] < min_frames:
+                if skipped is not None:
+                    skipped.append((dirpath, rows[-1]["frame"]))
                 continue
             meta_path = os.path.join(dirpath, "meta.json")
             seed = json.load(open(meta_path))["seed"] if os.path.exists(meta_path) else 0
@@ -337,12 +346,25 @@ def main() -> None:
     p.add_argument("--out", required=True, help="folder for the tables and plots")
     p.add_argument("--frames", type=int, default=None,
                    help="ignore evaluations after this many simulator frames")
+    p.add_argument("--min_frames", type=int, default=None,
+                   help="leave out runs that have not reached this many frames (in progress)")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--at", default="100000,250000,500000,1000000",
                    help="simulator frames for at_frames.md (evaluation return at each)")
     p.add_argument("--no_anchors", action="store_true")
     a = p.parse_args()
-    runs = find_runs(a.roots, a.frames)
+    skipped: list[tuple[str, int]] = []
+    runs = find_runs(a.roots, a.frames, a.min_frames, skipped)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "runs.md"), "w") as f:
+        f.write("Runs in this report:\n\n" + "".join(
+            f"- `{os.path.relpath(r.path)}`: {int(r.frames[-1]):,} frames, "
+            f"{len(r.frames)} evaluations\n" for r in sorted(runs, key=lambda r: r.path)))
+        if skipped:
+            f.write(f"\nLeft out (below --min_frames={a.min_frames:,}):\n\n" + "".join(
+                f"- `{os.path.relpath(p)}`: {int(fr):,} frames so far\n" for p, fr in skipped))
+    for p_, fr in skipped:
+        print(f"left out {p_}: {int(fr):,} frames < --min_frames", file=sys.stderr)
     groups = group(runs)
     os.makedirs(a.out, exist_ok=True)
 
