@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Copies the small files of every run under runs/study into results/study-250k/runs and
+# rebuilds the reports (run from the repository root). Checkpoints and recordings stay in runs/.
+set -euo pipefail
+out=results/study-250k
+for d in runs/study/*/*/seed*; do
+  rel=${d#runs/study/}
+  mkdir -p "$out/runs/$rel"
+  for f in config.json evals.jsonl meta.json summary.json metrics.jsonl stdout.log; do
+    if [ -f "$d/$f" ]; then cp "$d/$f" "$out/runs/$rel/$f"; fi
+  done
+done
+# report/: finished runs only (all 250k frames); report-all/: also the runs in progress that
+# passed 100k frames (curves are drawn over the frames every run of a method has).
+.venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
+  --min_frames 250000
+.venv/bin/python tools/report.py "$out/runs" --out "$out/report-all" --at 100000,250000 \
+  --min_frames 100000
