@@ -57,6 +57,9 @@ def _parse_flags(argv: list[str]) -> list[str]:
     return []
 
 
+LOCK_NAME = ".lock"
+
+
 def _lock(workdir: str):
     """Holds an exclusive lock on the workdir for the life of the process."""
     import fcntl
@@ -68,9 +71,6 @@ def _lock(workdir: str):
         raise UsageError(f"another process is training in {workdir}: wait for it, or pass "
                          "another --workdir") from None
     return f
-
-
-LOCK_NAME = ".lock"
 
 
 def _check_writable(workdir: str) -> None:

@@ -366,7 +366,7 @@ def main() -> None:
     for p_, fr in skipped:
         print(f"left out {p_}: {int(fr):,} frames < --min_frames", file=sys.stderr)
     groups = group(runs)
-    os.makedirs(a.out, exist_ok=True)
+    at = [int(float(x)) for x in a.at.split(",") if x]
 
     header, rows, _ = score_table(groups)
     table = markdown(header, rows)
@@ -377,14 +377,14 @@ def main() -> None:
         csv.writer(f).writerows([header, *rows])
     print(table)
 
-    ah, ar = at_frames_table(groups, [int(float(x)) for x in a.at.split(",") if x])
+    ah, ar = at_frames_table(groups, at)
     at_text = markdown(ah, ar)
     with open(os.path.join(a.out, "at_frames.md"), "w") as f:
         f.write("Evaluation return (mean of 10 episodes) at these simulator frames; mean +- "
                 "std over seeds.\n\n" + at_text)
     print(at_text)
     if not a.no_anchors:
-        nh, nr = anchors_at_table(groups, [int(float(x)) for x in a.at.split(",") if x])
+        nh, nr = anchors_at_table(groups, at)
         with open(os.path.join(a.out, "anchors_at_frames.md"), "w") as f:
             f.write("Published results of other implementations at the same frames (~: linear "
                     "interpolation between the nearest published frames; a rough guide "
