@@ -65,7 +65,28 @@ def test_report_tables_and_plots(tmp_path):
     assert "| ira | 0.28 +- 0.00 | 6 |" in runtime  # 40 s per 40k frames -> 1000 s / 1M
 
 
+def test_report_aggregates_only_tasks_every_method_has(tmp_path):
+    root = tmp_path / "runs"
+    for seed in range(2):
+        fake_run(root, "cheetah-run", "td3", seed, [10, 20, 30, 40])
+        fake_run(root, "cheetah-run", "ira", seed, [10, 30, 50, 60])
+        fake_run(root, "walker-walk", "td3", seed, [100, 200, 300, 300])  # no ira yet
+    out = tmp_path / "report"
+    p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
+                        "--reps", "100", "--no_anchors"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    # walker would give td3 a normalised 100 that ira cannot have: only cheetah counts
+    assert "| Avg (normalized; 1 of 2 tasks: those with every method) | 100.0 | 0.0 |" in \
+        (out / "table.md").read_text()
+    agg = (out / "aggregates.md").read_text()
+    assert "tasks: cheetah-run;" in agg and "left out (not every method has runs): walker-walk" \
+        in agg
+    assert "| td3 | 0.035 [" in agg  # (30+40)/2 / 1000, walker's 300 not mixed in
+
+
 def test_report_refuses_empty_input(tmp_path):
+
     p = subprocess.run([sys.executable, "tools/report.py", str(tmp_path), "--out",
                         str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode != 0 and "no runs" in p.stderr

@@ -10,7 +10,10 @@ groups them by task (domain-task) and method (the run directory's parent name, e
   last 10 evaluations, the paper's protocol), and the 100-scaled min-max normalised average
   across the methods shown (the paper's "Avg (normalized)" row);
 - aggregates.md / aggregates.png: rliable's IQM, mean and median with 95% stratified
-  bootstrap confidence intervals over tasks and seeds (returns / 1000, dm_control's scale);
+  bootstrap confidence intervals over tasks and seeds (returns / 1000, dm_control's scale).
+  The normalised average and the aggregates use only the tasks that every method has runs
+  on (while a study is in progress, a method missing a task would otherwise be compared on
+  other tasks); the tasks left out are named;
 - curves_<task>.png: evaluation return against simulator frames, mean with a half-std band
   over seeds (as in the paper), with published results from results/anchors overlaid at
   matching frames and labelled as other implementations;
@@ -122,8 +125,18 @@ def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
 
 
 # ---------------------------------------------------------------- the paper's table
+def complete_tasks(groups) -> list[str]:
+    """The tasks on which every method in `groups` has runs: the only ones an aggregate over
+    methods may use (a method missing a task would otherwise be compared on other tasks)."""
+    methods = {m for t in groups.values() for m in t}
+    return [t for t in sorted(groups) if methods <= set(groups[t])]
+
+
 def score_table(groups) -> tuple[list[str], list[list[str]], dict[str, float]]:
+    """The paper's table; its last row is the min-max normalised average over the tasks
+    that every method has (see `complete_tasks`), with the count in the row's label."""
     methods = sorted({m for t in groups.values() for m in t})
+    complete = complete_tasks(groups)
     rows, normalised = [], collections.defaultdict(list)
     for task in sorted(groups):
         means = {m: np.mean([r.score() for r in groups[task][m]]) for m in groups[task]}
@@ -137,10 +150,13 @@ def score_table(groups) -> tuple[list[str], list[list[str]], dict[str, float]]:
             best = " **" if means[m] == hi and len(means) > 1 else ""
             row.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f} (n={len(scores)})"
                        f"{best}")
-            normalised[m].append(100.0 * (means[m] - lo) / (hi - lo) if hi > lo else 100.0)
+            if task in complete:
+                normalised[m].append(100.0 * (means[m] - lo) / (hi - lo) if hi > lo else 100.0)
         rows.append(row)
     avg = {m: float(np.mean(v)) for m, v in normalised.items()}
-    rows.append(["Avg (normalized)"] + [f"{avg[m]:.1f}" if m in avg else "-" for m in methods])
+    label = "Avg (normalized)" if len(complete) == len(groups) else \
+        f"Avg (normalized; {len(complete)} of {len(groups)} tasks: those with every method)"
+    rows.append([label] + [f"{avg[m]:.1f}" if m in avg else "-" for m in methods])
     return ["task", *methods], rows, avg
 
 
@@ -170,31 +186,29 @@ def markdown(header: list[str], rows: list[list[str]]) -> str:
 
 
 # ---------------------------------------------------------------- rliable
-def aggregates(groups, reps: int = 2000) -> tuple[dict, dict]:
-    """IQM / mean / median over (seeds x tasks) with stratified bootstrap CIs.
-
-    Methods must have runs on the same tasks; seeds are padded by resampling only if a
-    method has unequal seed counts across tasks (rliable needs a full matrix), which is
-    reported in the markdown.
-    """
+def aggregates(groups, reps: int = 2000) -> tuple[dict, dict, list[str], int]:
+    """IQM / mean / median of score / 1000 over (seeds x tasks), with 95 % stratified
+    bootstrap CIs, over the tasks every method has (`complete_tasks`). rliable needs the
+    same number of runs per task, so each method uses its first n seeds on every task,
+    n = its smallest seed count there. Returns (point, ci, tasks used, n)."""
     from rliable import library as rly
     from rliable import metrics
 
-    tasks = sorted(groups)
+    tasks = complete_tasks(groups)
+    if not tasks:
+        return {}, {}, [], 0
     methods = sorted({m for t in groups.values() for m in t})
-    scores = {}
-    for m in methods:
-        if not all(m in groups[t] for t in tasks):
-            continue
-        n = min(len(groups[t][m]) for t in tasks)
-        scores[m] = np.array([[r.score() / 1000.0 for r in groups[t][m][:n]] for t in tasks]).T
+    n = min(len(groups[t][m]) for t in tasks for m in methods)
+    scores = {m: np.array([[r.score() / 1000.0
+                            for r in sorted(groups[t][m], key=lambda r: r.seed)[:n]]
+                           for t in tasks]).T for m in methods}
 
     def agg(x):
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),
                          metrics.aggregate_median(x)])
 
     point, ci = rly.get_interval_estimates(scores, agg, reps=reps)
-    return point, ci
+    return point, ci, tasks, n
 
 
 def plot_aggregates(point, ci, path: str) -> None:
@@ -390,7 +404,8 @@ def main() -> None:
                     "interpolation between the nearest published frames; a rough guide "
                     "only).\n\n" + markdown(nh, nr))
 
-    point, ci = aggregates(groups, a.reps)
+    point, ci, used, n = aggregates(groups, a.reps)
+    left = [t for t in sorted(groups) if t not in used]
     if point:
         lines = ["| method | IQM | mean | median |", "|---|---|---|---|"]
         for m in sorted(point):
@@ -398,11 +413,16 @@ def main() -> None:
                      for j in range(3)]
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         text = ("rliable aggregates of score / 1000 over tasks x seeds, 95% stratified "
-                f"bootstrap CIs ({a.reps} resamples).\n\n" + "\n".join(lines) + "\n")
+                f"bootstrap CIs ({a.reps} resamples); tasks: {', '.join(used)}; {n} seeds "
+                "per task and method"
+                + (f"; left out (not every method has runs): {', '.join(left)}" if left else "")
+                + ".\n\n" + "\n".join(lines) + "\n")
         with open(os.path.join(a.out, "aggregates.md"), "w") as f:
             f.write(text)
         plot_aggregates(point, ci, os.path.join(a.out, "aggregates.png"))
         print(text)
+    else:
+        print("no aggregates: no task has runs of every method", file=sys.stderr)
     plot_curves(groups, a.out, anchors=not a.no_anchors)
     plot_overestimation(groups, a.out)
     rh, rr = runtime_table(groups)
