@@ -86,10 +86,28 @@ def test_report_aggregates_only_tasks_every_method_has(tmp_path):
 
 
 def test_report_refuses_empty_input(tmp_path):
-
     p = subprocess.run([sys.executable, "tools/report.py", str(tmp_path), "--out",
                         str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode != 0 and "no runs" in p.stderr
+
+
+def test_sweep_status_shows_each_runs_progress(tmp_path):
+    root = tmp_path / "sweep"
+    # seed 0 finished (summary.json at the budget); seed 1 stopped after two evaluations,
+    # 5000 steps apart and 100 s apart -> 50 steps/s, 10000 steps left -> 200 s
+    d = fake_run(root, "cheetah-run", "td3", 0, [10, 20, 30, 40])
+    (d / "summary.json").write_text(json.dumps({"step": 20000}))
+    fake_run(root, "cheetah-run", "td3", 1, [10, 20], wall_per_eval=100.0)
+    p = subprocess.run([sys.executable, "tools/sweep.py", f"--root={root}", "--tasks=cheetah",
+                        "--algorithms=td3", "--seeds=0,1,2", "--num_steps=20000", "--status"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    lines = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines()[1:]}
+    assert lines["cheetah-run/td3/seed0"] == ["finished", "20,000", "40,000", "40.0"]
+    assert lines["cheetah-run/td3/seed1"] == ["stopped", "10,000", "20,000", "20.0", "50.0",
+                                              "0.1", "h"]
+    assert lines["cheetah-run/td3/seed2"] == ["not", "started"]
+    assert not (root / "cheetah-run" / "td3" / "seed2").exists()  # nothing was started
 
 
 def test_sweep_skips_finished_runs(tmp_path):

@@ -7,7 +7,9 @@ Each run is `python -m ira.main` in its own workdir `<root>/<domain>-<task>/<nam
 with its output in `stdout.log` there. A run whose summary.json shows the full budget is
 skipped; an interrupted one resumes from its checkpoint (the binary does that itself), so
 re-running the same sweep command continues where it stopped. `--variant name:key=value,...`
-adds config overrides under a name (e.g. `--variant k5:ira.k=5`).
+adds config overrides under a name (e.g. `--variant k5:ira.k=5`). The same command with
+`--status` prints where each run of the grid stands (last evaluation, speed since the one
+before it, estimated time left) and starts nothing.
 
 Backends: `LocalBackend` runs N subprocesses at once. A cluster backend only has to
 implement `Backend.run(jobs) -> list[int]` (e.g. submit each Job's argv to Ray or Slurm).
@@ -60,6 +62,40 @@ class Job:
             return False
         with open(path) as f:
             return json.load(f).get("step", 0) >= self.num_steps
+
+    def progress(self) -> list[dict]:
+        """The last two complete rows of the run's evals.jsonl (fewer if it has fewer)."""
+        path = os.path.join(self.workdir, "evals.jsonl")
+        if not os.path.exists(path):
+            return []
+        rows = []
+        with open(path) as f:
+            for line in f:
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:  # a killed run's torn last line
+                    pass
+        return rows[-2:]
+
+    def status_row(self) -> str:
+        """One line: state, last evaluation (step, frames, return), speed and time left."""
+        rows = self.progress()
+        if self.finished():
+            state = "finished"
+        elif self.running():
+            state = "running"
+        else:
+            state = "stopped" if rows else "not started"
+        if not rows:
+            return f"{self.name:40} {state}"
+        last = rows[-1]
+        line = (f"{self.name:40} {state:12} {last['step']:>8,} {last['frame']:>9,} "
+                f"{last.get('eval/return', float('nan')):8.1f}")
+        if len(rows) == 2 and last["wall"] > rows[0]["wall"] and state != "finished":
+            speed = (last["step"] - rows[0]["step"]) / (last["wall"] - rows[0]["wall"])
+            left = max(self.num_steps - last["step"], 0) / speed if speed > 0 else float("inf")
+            line += f" {speed:8.1f} {left / 3600:7.1f} h"
+        return line
 
 
 class Backend:
@@ -139,6 +175,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads per run")
     p.add_argument("--nice", type=int, default=0, help="niceness of the runs")
     p.add_argument("--dry_run", action="store_true", help="print the commands only")
+    p.add_argument("--status", action="store_true",
+                   help="print each run's state, last evaluation, speed and time left; "
+                   "start nothing")
     p.add_argument("extra", nargs="*", help="further flags for ira.main, after --")
     a = p.parse_args()
     variants = {"": []}
@@ -149,6 +188,12 @@ def main() -> None:
             variants[name] = [kv for kv in rest.split(",") if kv]
     jobs = make_jobs(a.root, a.tasks.split(","), a.algorithms.split(","),
                      [int(s) for s in a.seeds.split(",")], a.num_steps, variants, a.extra)
+    if a.status:
+        print(f"{'run':40} {'state':12} {'step':>8} {'frames':>9} {'return':>8} "
+              f"{'steps/s':>8} {'left':>9}")
+        for j in jobs:
+            print(j.status_row())
+        return
     finished = [j for j in jobs if j.finished()]
     busy = [j for j in jobs if not j.finished() and j.running()]
     todo = [j for j in jobs if j not in finished and j not in busy]
