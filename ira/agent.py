@@ -110,9 +110,7 @@ class Agent:
         a_opt [B, A], a_sub [B, A], phi_neighbours [E, B, K, H] (target features).
         """
         res = self.index.search(pi, self.k)
-        slots = res.slots if self.action_buffer.data.device == res.slots.device \
-            else res.slots.to(self.action_buffer.data.device)
-        neighbours = self.action_buffer.data[slots].to(self.device)  # [B, K, A]
+        neighbours = self.index.gather(res.slots).to(self.device)  # [B, K, A]
         out = {"neighbours": neighbours, "distances": res.distances}
         if self.k == 1:  # NNTD3: the single nearest action is the anchor, no ranking
             out["a_opt"] = neighbours[:, 0]

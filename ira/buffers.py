@@ -168,3 +168,32 @@ class ActionBuffer:
                 f"{self.capacity}")
         self.data[:state["size"]] = state["data"]
         self.ptr, self.size, self.count = state["ptr"], state["size"], state["count"]
+
+
+class DeviceMirror:
+    """A copy of an ActionBuffer's `data` on another device (a GPU), kept current by copying
+    only the slots written since the last `sync()` (O(new inserts) per call, not O(n)).
+
+    Like a retrieval index it follows `buffer.add`; after `buffer.load_state_dict` (or any
+    other write to `buffer.data`) call `reset()`, and the next `sync()` copies everything.
+    """
+
+    def __init__(self, buffer: ActionBuffer, device: str | torch.device):
+        self.buffer = buffer
+        self.device = torch.device(device)
+        self.data: torch.Tensor | None = None  # [capacity, act_dim] on `device`
+        self._seen = 0  # buffer.count at the last sync
+
+    def reset(self) -> None:
+        self.data = None
+
+    def sync(self) -> torch.Tensor:
+        """Brings the copy up to date; returns its filled part [size, act_dim] on `device`."""
+        buf = self.buffer
+        if self.data is None or buf.count < self._seen:  # first use, reset, or a new buffer
+            self.data = buf.data.to(self.device, copy=True)
+        elif buf.count > self._seen:
+            slots = buf.slots_since(self._seen)
+            self.data[slots.to(self.device)] = buf.data[slots].to(self.device)
+        self._seen = buf.count
+        return self.data[:buf.size]

@@ -79,7 +79,8 @@ CUDA and backend="torch"
 ------------------------
 On a CUDA device (and with backend="torch" on the CPU) the search is `brute_force_knn`,
 chunked brute force in torch, which is cheap on a GPU; on CUDA the index keeps a device copy
-of the buffer that `sync()` updates incrementally. backend="torch" is never chosen silently:
+of the buffer (`buffers.DeviceMirror`) that `sync()` updates incrementally, and `gather`
+reads the neighbours from it. backend="torch" is never chosen silently:
 "auto" means native on the CPU and torch on a GPU, and a failed native build raises.
 
 Build: ira/_knn.c is compiled on first use with the system gcc (-O3 -march=native) into a
@@ -103,7 +104,7 @@ from typing import Literal
 
 import torch
 
-from ira.buffers import ActionBuffer
+from ira.buffers import ActionBuffer, DeviceMirror
 
 Metric = Literal["linf", "l1", "l2"]
 Backend = Literal["auto", "native", "torch"]
@@ -422,7 +423,8 @@ class KNNIndex:
         self._seen = 0  # buffer.count when the index last caught up
         self._built_count = -1  # buffer.count at the last full (re)build; -1: never
         self._built_size = 0
-        self._dev_data: torch.Tensor | None = None  # CUDA copy of buffer.data
+        # the buffer's copy on a GPU, which the torch backend searches there
+        self._mirror = DeviceMirror(buffer, self.device) if self.device.type != "cpu" else None
         self._stats: torch.Tensor | None = None  # native work counters, see search_stats()
         self._test_flags = 0  # 1: start from a far too tight bound (tests the safety net)
         self.sync()
@@ -431,6 +433,8 @@ class KNNIndex:
     def rebuild(self) -> None:
         """Rebuilds all index state from the buffer (needed after buffer.load_state_dict)."""
         self._built_count = -1
+        if self._mirror is not None:
+            self._mirror.reset()
         self.sync()
 
     def sync(self) -> None:
@@ -440,8 +444,8 @@ class KNNIndex:
             self._built_count = -1
         new = buf.count - self._seen
         if self.backend == "torch":
-            if self.device.type != "cpu":
-                self._sync_device(new)
+            if self._mirror is not None:
+                self._mirror.sync()
             self._seen = buf.count
             return
         due = buf.count - self._built_count >= max(self._built_size, _MIN_REBUILD)
@@ -458,15 +462,6 @@ class KNNIndex:
                 self._built_count = -1
                 raise ValueError("the action buffer holds NaN or inf actions: check what is "
                                  "added to it")
-
-    def _sync_device(self, new: int) -> None:
-        buf = self.buffer
-        if self._dev_data is None or self._built_count < 0:
-            self._dev_data = buf.data.to(self.device)
-            self._built_count = buf.count
-        elif new > 0:
-            slots = buf.slots_since(self._seen)
-            self._dev_data[slots.to(self.device)] = buf.data[slots].to(self.device)
 
     def _build_native(self) -> None:
         """Chooses the boundaries from a sample of the buffer and encodes every slot."""
@@ -546,7 +541,7 @@ class KNNIndex:
         self.sync()
         n = self.buffer.size
         if self.backend == "torch":
-            data = self.buffer.actions if self._dev_data is None else self._dev_data[:n]
+            data = self.buffer.actions if self._mirror is None else self._mirror.sync()
             return brute_force_knn(data, queries, k, self.metric)  # type: ignore[arg-type]
         q = queries.contiguous()
         b = q.shape[0]
@@ -564,3 +559,11 @@ class KNNIndex:
         if self.metric == "l2":
             dist.sqrt_()  # the kernel ranks by the squared distance
         return KNNResult(dist, slots)
+
+    def gather(self, slots: torch.Tensor) -> torch.Tensor:
+        """The buffer's actions at `slots` (e.g. a search's [B, k]) -> [..., d], on `device`
+        (from the device copy on a GPU, so neither the slots nor the actions visit the host)."""
+        if self._mirror is not None:
+            self.sync()
+            return self._mirror.data[slots]  # type: ignore[index]
+        return self.buffer.data[slots]

@@ -6,7 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ira.buffers import ActionBuffer, BufferTooLargeError, ReplayBuffer
+from ira.buffers import ActionBuffer, BufferTooLargeError, DeviceMirror, ReplayBuffer
 
 
 def _fill(buf, n, obs_dim=3, act_dim=2):
@@ -47,6 +47,31 @@ def test_replay_refuses_empty_and_impossible_sizes():
 
 
 @settings(max_examples=60, deadline=None)
+@given(cap=st.integers(1, 20),
+       steps=st.lists(st.tuples(st.integers(0, 45), st.booleans()), min_size=1, max_size=10))
+def test_device_mirror_follows_the_buffer_incrementally(cap, steps):
+    """The GPU copy's update logic, run with a CPU "device" (a real copy: copy=True)."""
+    buf = ActionBuffer(cap, 2)
+    mirror = DeviceMirror(buf, "cpu")
+    total = 0
+    for m, sync in steps:  # add m actions (more than cap included), sync only sometimes
+        buf.add(torch.arange(total, total + m, dtype=torch.float32)[:, None].expand(m, 2))
+        total += m
+        if sync:
+            got = mirror.sync()
+            assert got.data_ptr() != buf.data.data_ptr()  # a copy, not the buffer itself
+            assert torch.equal(got, buf.actions)
+    state = buf.state_dict()
+    other = ActionBuffer(cap, 2)
+    other.add(-torch.ones(cap, 2))  # different contents, then the checkpoint is loaded
+    other.load_state_dict(state)
+    m2 = DeviceMirror(other, "cpu")
+    m2.sync()
+    other.data.zero_()  # a write that bypasses add(): reset() makes the next sync recopy
+    m2.reset()
+    assert torch.equal(m2.sync(), other.actions)
+
+
 @given(cap=st.integers(1, 20), chunks=st.lists(st.integers(1, 30), min_size=1, max_size=8))
 def test_action_buffer_keeps_exactly_the_newest(cap, chunks):
     buf = ActionBuffer(cap, 1)

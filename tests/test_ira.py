@@ -39,6 +39,9 @@ class BruteIndex:
         order = torch.sort(d, dim=1, stable=True).indices[:, :k]
         return Result(torch.gather(d, 1, order), order)
 
+    def gather(self, slots):
+        return self.buffer.data[slots]
+
 
 def make(algorithm, **overrides):
     cfg = configlib.resolve(tiny_config(algorithm, **{"agent.hidden": (H, H),

@@ -407,3 +407,5 @@ def test_cuda_index_matches_cpu():
         ref = reference(buf.actions, q, 10, metric)
         assert torch.equal(res.slots.cpu(), ref.slots) if metric == "linf" else True
         assert_same_up_to_ties(KNNResult(res.distances.cpu(), res.slots.cpu()), ref)
+        got = index.gather(res.slots)  # from the device copy, without a trip to the host
+        assert got.device.type == "cuda" and torch.equal(got.cpu(), buf.data[res.slots.cpu()])
