@@ -85,6 +85,22 @@ def test_report_aggregates_only_tasks_every_method_has(tmp_path):
     assert "| td3 | 0.035 [" in agg  # (30+40)/2 / 1000, walker's 300 not mixed in
 
 
+def test_report_overestimation_methods(tmp_path):
+    root = tmp_path / "runs"
+    fake_run(root, "cheetah-run", "td3-d1", 0, [10, 20, 30, 40])
+    fake_run(root, "cheetah-run", "ira", 0, [10, 30, 50, 60])
+    args = [sys.executable, "tools/report.py", str(root), "--reps", "50", "--no_anchors"]
+    p = subprocess.run([*args, "--out", str(tmp_path / "a"), "--overestimation=td3-d1,ira"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (tmp_path / "a" / "overestimation.png").stat().st_size > 0
+    p = subprocess.run([*args, "--out", str(tmp_path / "b"), "--overestimation=td3d1,ira"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    assert p.stderr.strip().splitlines()[-1] == (
+        "error: --overestimation names td3d1, which no run has: choose from ira, td3-d1")
+
+
 def test_report_refuses_empty_input(tmp_path):
     p = subprocess.run([sys.executable, "tools/report.py", str(tmp_path), "--out",
                         str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)

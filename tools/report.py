@@ -23,7 +23,8 @@ groups them by task (domain-task) and method (the run directory's parent name, e
   published frames where needed, and marked so);
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
 - overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
-  and its discounted Monte-Carlo return over training, per method.
+  and its discounted Monte-Carlo return over training, per method (`--overestimation
+  td3-d1,ira` restricts it to the paper's TD3 (d=1) vs IRA (d=1)).
 `--frames` cuts every run at a frame budget, so runs of different lengths compare fairly;
 `--min_frames` leaves out runs still in progress (runs.md lists what was used and left out).
 """
@@ -310,12 +311,16 @@ def plot_curves(groups, out: str, anchors: bool = True) -> list[str]:
     return paths
 
 
-def plot_overestimation(groups, out: str) -> str | None:
+def plot_overestimation(groups, out: str, methods: list[str] | None = None) -> str | None:
+    """Predicted Q vs discounted MC return over training per task, for `methods` (all if
+    None; the paper compares TD3 with d = 1 and IRA, e.g. ["td3-d1", "ira"])."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if methods is not None:
+        groups = {t: {m: rs for m, rs in g.items() if m in methods} for t, g in groups.items()}
     tasks = [t for t in sorted(groups) if any(
         np.isfinite(r.q_mean).any() for rs in groups[t].values() for r in rs)]
     if not tasks:
@@ -366,6 +371,9 @@ def main() -> None:
     p.add_argument("--at", default="100000,250000,500000,1000000",
                    help="simulator frames for at_frames.md (evaluation return at each)")
     p.add_argument("--no_anchors", action="store_true")
+    p.add_argument("--overestimation", default="",
+                   help="comma list of the methods in overestimation.png (default: all), "
+                   "e.g. td3-d1,ira for the paper's TD3 (d=1) vs IRA (d=1)")
     a = p.parse_args()
     skipped: list[tuple[str, int]] = []
     runs = find_runs(a.roots, a.frames, a.min_frames, skipped)
@@ -424,7 +432,12 @@ def main() -> None:
     else:
         print("no aggregates: no task has runs of every method", file=sys.stderr)
     plot_curves(groups, a.out, anchors=not a.no_anchors)
-    plot_overestimation(groups, a.out)
+    over = a.overestimation.split(",") if a.overestimation else None
+    known = {m for t in groups.values() for m in t}
+    if over and not set(over) <= known:
+        raise SystemExit(f"error: --overestimation names {', '.join(sorted(set(over) - known))}"
+                         f", which no run has: choose from {', '.join(sorted(known))}")
+    plot_overestimation(groups, a.out, over)
     rh, rr = runtime_table(groups)
     rt = markdown(rh, rr)
     with open(os.path.join(a.out, "runtime.md"), "w") as f:

@@ -12,7 +12,8 @@ for d in runs/study/*/*/seed*; do
 done
 # report/: finished runs only (all 250k frames); report-all/: also the runs in progress that
 # passed 100k frames (curves are drawn over the frames every run of a method has).
+# report/overestimation.png: the paper's TD3 (d=1) vs IRA (d=1); report-all/: every method.
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
-  --min_frames 250000
+  --min_frames 250000 --overestimation td3-d1,ira
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report-all" --at 100000,250000 \
   --min_frames 100000
