@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -25,6 +26,38 @@ def discounted_returns(reward: np.ndarray, discount: np.ndarray, gamma: float) -
         g = reward[t] + gamma * discount[t] * g
         out[t] = g
     return out
+
+
+def complete_steps(discount: np.ndarray, gamma: float, tail_weight: float = 0.05) -> int:
+    """How many leading steps of an episode have a nearly complete MC return.
+
+    An episode cut by the time limit after T steps misses, at step t, the discounted tail
+    gamma^(T - t) * V(s_T). This counts the steps t whose missing tail has weight
+    gamma^(T - t) <= `tail_weight` (T - ceil(log(tail_weight) / log(gamma)) of them: 201 of
+    500 at gamma = 0.99), or all T if the episode ended by termination (last discount 0).
+    """
+    t_len = len(discount)
+    if t_len == 0 or discount[-1] == 0.0 or gamma <= 0.0:
+        return t_len
+    if gamma >= 1.0:
+        return 0
+    return max(t_len - math.ceil(math.log(tail_weight) / math.log(gamma)), 0)
+
+
+def value_gap(min_q: np.ndarray, mc_return: np.ndarray, discount: np.ndarray, gamma: float,
+              tail_weight: float = 0.05) -> dict[str, float] | None:
+    """Mean predicted Q (min over critics) and mean MC return over the steps whose MC return
+    is nearly complete (`complete_steps`); [T] arrays in, None if there are none.
+
+    Averaging over a whole time-limited episode instead would compare the critic's
+    infinite-horizon estimate with returns cut short near the end (at gamma = 0.99 and
+    T = 500 about 20 % too low on average), which reads as overestimation that is not there.
+    """
+    n = complete_steps(discount, gamma, tail_weight)
+    if n == 0:
+        return None
+    q, g = float(np.mean(min_q[:n])), float(np.mean(mc_return[:n]))
+    return {"q": q, "mc_return": g, "gap": q - g, "steps": float(n)}
 
 
 @dataclasses.dataclass

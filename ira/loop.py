@@ -21,7 +21,7 @@ from ira import configlib, faults
 from ira.agent import Agent
 from ira.buffers import ActionBuffer, ReplayBuffer
 from ira.envs import DMCEnv
-from ira.evaluation import evaluate
+from ira.evaluation import evaluate, value_gap
 from ira.logger import Clock, Logger
 
 EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed is seed + this
@@ -177,6 +177,9 @@ class Trainer:
             values["eval/q_mean"] = float(rec.q.min(axis=1).mean())
             values["eval/mc_return_mean"] = float(rec.mc_return.mean())
             values["eval/overestimation"] = float((rec.q.min(axis=1) - rec.mc_return).mean())
+            gap = value_gap(rec.q.min(axis=1), rec.mc_return, rec.discount, c.agent.discount)
+            if gap is not None:  # only the steps whose MC return is nearly complete
+                values.update({f"eval/head_{k}": v for k, v in gap.items()})
         self.logger.scalars(clock, values)
         for r in result.records:
             self.logger.episode(clock, r)

@@ -49,6 +49,18 @@ def test_run_directory_contents(td3_run):
     assert "eval at step 400" in proc.stderr
 
 
+def test_evaluations_log_the_value_gap_over_complete_returns(tmp_path):
+    # 25-step episodes at gamma 0.5: the last 5 steps' MC returns are cut short
+    proc = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={tmp_path}",
+                       *flag_overrides(num_steps=200), "--config.agent.discount=0.5",
+                       "--config.logging.rerun.enabled=False"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    evals = read_jsonl(tmp_path / "evals.jsonl")
+    assert [e["eval/head_steps"] for e in evals] == [20.0, 20.0]
+    for e in evals:
+        assert e["eval/head_gap"] == pytest.approx(e["eval/head_q"] - e["eval/head_mc_return"])
+
+
 def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     workdir, _ = td3_run
     more = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",

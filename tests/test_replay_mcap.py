@@ -52,6 +52,33 @@ def test_show_prints_the_step_range(run, capsys):
     assert f"{rec.reward[3]:.3f}" in table[0] and "opt=" in table[0] and "d0=" in table[0]
 
 
+def test_values_average_the_steps_with_a_complete_return(run, capsys, tmp_path):
+    import json
+
+    import numpy as np
+
+    workdir, capture, _ = run
+    out_path = tmp_path / "values.jsonl"
+    # gamma 0.5: the last ceil(log 0.05 / log 0.5) = 5 steps of each episode are left out
+    status, out, _ = tool(capsys, "values", workdir, "--gamma=0.5", f"--jsonl={out_path}")
+    assert status == 0
+    rows = [json.loads(x) for x in out_path.read_text().splitlines()]
+    assert [r["step"] for r in rows] == [100, 200] and len(out.strip().splitlines()) == 3
+    for row, (_, rec) in zip(rows, capture.episodes):
+        n = EPISODE - 5
+        mc = np.zeros(EPISODE)  # this episode's MC return at gamma 0.5, by hand
+        g = 0.0
+        for t in reversed(range(EPISODE)):
+            g = rec.reward[t] + 0.5 * rec.discount[t] * g
+            mc[t] = g
+        assert row["head_steps"] == n
+        assert row["head_q"] == pytest.approx(rec.q.min(axis=1)[:n].mean(), rel=1e-5)
+        assert row["head_mc_return"] == pytest.approx(mc[:n].mean(), rel=1e-5)
+    # At the run's own gamma (0.99) no step of a 25-step episode has a complete return.
+    status, out, _ = tool(capsys, "values", workdir)
+    assert status == 0 and out.strip().splitlines()[1].split()[4:] == ["0", "-", "-", "-"]
+
+
 def test_export_gif_and_mp4(run, capsys, tmp_path):
     workdir, _, no_render = run
     if no_render:

@@ -21,8 +21,8 @@ def fake_run(root, task, method, seed, returns, wall_per_eval=10.0):
     with open(d / "evals.jsonl", "w") as f:
         for i, r in enumerate(returns):
             f.write(json.dumps({"step": 5000 * (i + 1), "frame": 10000 * (i + 1),
-                                "eval/return": r, "eval/q_mean": r / 10,
-                                "eval/mc_return_mean": r / 12,
+                                "eval/return": r, "eval/head_q": r / 10,
+                                "eval/head_mc_return": r / 12,
                                 "wall": wall_per_eval * (i + 1)}) + "\n")
         f.write('{"step": 99, "fra')  # a torn last line, as a killed run leaves
     return d
@@ -94,6 +94,23 @@ def test_report_overestimation_methods(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert (tmp_path / "a" / "overestimation.png").stat().st_size > 0
+    over = (tmp_path / "a" / "overestimation.md").read_text()
+    assert "| cheetah-run | ira | +20.0 % | 1 | 30,000-40,000 |" in over  # Q = r/10, MC = r/12
+    # An older run without eval/head_* keys: its values come from replay_mcap's values.jsonl.
+    d = fake_run(root, "cheetah-run", "td3-d1", 1, [10, 20, 30, 40])
+    rows = [json.loads(x) for x in (d / "evals.jsonl").read_text().splitlines()[:-1]]
+    (d / "evals.jsonl").write_text("".join(
+        json.dumps({k: v for k, v in r.items() if not k.startswith("eval/head")}) + "\n"
+        for r in rows))
+    (d / "values.jsonl").write_text("".join(json.dumps(
+        {"step": r["step"], "index": 0, "head_q": 2.0, "head_mc_return": 1.0}) + "\n"
+        for r in rows))
+    p = subprocess.run([*args, "--out", str(tmp_path / "c"), "--overestimation=td3-d1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    # seed 0: +20 %, seed 1: +100 % -> +60 % over both
+    assert "| cheetah-run | td3-d1 | +60.0 % | 2 |" in \
+        (tmp_path / "c" / "overestimation.md").read_text()
     p = subprocess.run([*args, "--out", str(tmp_path / "b"), "--overestimation=td3d1,ira"],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode != 0

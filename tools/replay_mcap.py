@@ -4,6 +4,7 @@ r"""Inspects the MCAP evaluation recordings of a run (`<workdir>/mcap/eval-<step
   python tools/replay_mcap.py show RUN --episode=50000 --start=0 --end=20   # per-step table
   python tools/replay_mcap.py export RUN --episode=50000 --out=clip.gif     # or clip.mp4
   python tools/replay_mcap.py rerun RUN --episode=50000 --out=ep.rrd        # for the viewer
+  python tools/replay_mcap.py values RUN [--jsonl values.jsonl]   # predicted Q vs MC return
 
 PATH is a run directory, its mcap/ directory, or one .mcap file. --episode picks a file of
 a directory by evaluation step (STEP or STEP:INDEX; default: the last one). A file cut
@@ -14,6 +15,7 @@ lost. A missing, empty or non-MCAP file is a one-line error with exit status 2.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -23,6 +25,7 @@ if ROOT not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from ira.evaluation import discounted_returns, value_gap  # noqa: E402
 from ira.sinks import mcap_sink  # noqa: E402
 from ira.sinks.mcap_sink import EpisodeFile, NotMcapError  # noqa: E402
 
@@ -178,6 +181,46 @@ def cmd_rerun(args) -> None:
           f"{os.path.basename(path)} to {args.out} (open with: rerun {args.out})")
 
 
+def _gamma(ep: EpisodeFile, given: float | None, path: str) -> float:
+    if given is not None:
+        return given
+    try:
+        return float(json.loads(ep.run["config"])["agent"]["discount"])
+    except (KeyError, TypeError, ValueError):
+        raise ToolError(f"{path} does not name its discount: pass --gamma") from None
+
+
+def cmd_values(args) -> None:
+    """Predicted Q (min over critics) vs the discounted MC return (recomputed from the
+    rewards at the run's discount, or --gamma), averaged over the steps whose MC return is
+    nearly complete (ira.evaluation.complete_steps), per episode."""
+    rows = []
+    print(f"{'file':<26} {'step':>9} {'i':>2} {'return':>9} {'steps':>5} {'Q':>9} {'MC':>9} "
+          f"{'Q - MC':>9}")
+    for path in files_of(args.path):
+        ep = read(path)
+        n = ep.complete_steps
+        reward = [m for _, _, m in ep.messages["/reward"]][:n]
+        min_q = np.array([m["min_q"] for _, _, m in ep.messages["/q"]][:n])
+        discount = np.array([m["discount"] for m in reward])
+        gamma = _gamma(ep, args.gamma, path)
+        mc = discounted_returns(np.array([m["reward"] for m in reward]), discount, gamma)
+        gap = value_gap(min_q, mc, discount, gamma)
+        meta = {k: int(ep.episode[k]) for k in ("step", "index", "frame") if k in ep.episode}
+        row = {**meta, "return": ep.total_return,
+               **({f"head_{k}": v for k, v in gap.items()} if gap else {})}
+        rows.append(row)
+        cells = (f"{gap['steps']:5.0f} {gap['q']:9.2f} {gap['mc_return']:9.2f} "
+                 f"{gap['gap']:+9.2f}" if gap else f"{0:5d} {'-':>9} {'-':>9} {'-':>9}")
+        print(f"{os.path.basename(path):<26} {row.get('step', '?'):>9} {row.get('index', '?'):>2} "
+              f"{ep.total_return:9.2f} {cells}")
+    if args.jsonl:
+        tmp = args.jsonl + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows)
+        os.replace(tmp, args.jsonl)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -188,7 +231,7 @@ def parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=help_, description=help_)
         s.add_argument("path", help="run directory, its mcap/ directory, or one .mcap file")
         s.set_defaults(fn=fn)
-        if name != "list":
+        if name not in ("list", "values"):
             s.add_argument("--episode", help="STEP or STEP:INDEX (default: the last episode)")
         return s
 
@@ -202,6 +245,11 @@ def parser() -> argparse.ArgumentParser:
                    help="frame rate (default: real time, from the frames' sim timestamps)")
     s = add("rerun", "re-log one episode into an .rrd for the Rerun viewer", cmd_rerun)
     s.add_argument("--out", required=True, help="output .rrd file")
+    s = add("values", "predicted Q vs discounted MC return per episode, over the steps whose "
+            "MC return is nearly complete (tail weight gamma^(T-t) <= 0.05)", cmd_values)
+    s.add_argument("--gamma", type=float, default=None,
+                   help="discount (default: the run's agent.discount, from the file)")
+    s.add_argument("--jsonl", default=None, help="also write the rows to this JSONL file")
     return p
 
 

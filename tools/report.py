@@ -22,9 +22,11 @@ groups them by task (domain-task) and method (the run directory's parent name, e
 - anchors_at_frames.md: the published results at those frames (interpolated between
   published frames where needed, and marked so);
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
-- overestimation.png: predicted Q (min over critics, on the recorded evaluation episode)
-  and its discounted Monte-Carlo return over training, per method (`--overestimation
-  td3-d1,ira` restricts it to the paper's TD3 (d=1) vs IRA (d=1)).
+- overestimation.png / .md: predicted Q (min over critics, on the recorded evaluation
+  episode) and its discounted Monte-Carlo return over training, per method, over the
+  episode's steps whose MC return is nearly complete (`value_columns`), and the mean
+  relative gap late in training (`--overestimation td3-d1,ira` restricts both to the
+  paper's TD3 (d=1) vs IRA (d=1)).
 `--frames` cuts every run at a frame budget, so runs of different lengths compare fairly;
 `--min_frames` leaves out runs still in progress (runs.md lists what was used and left out).
 """
@@ -54,8 +56,8 @@ class Run:
     seed: int
     frames: np.ndarray  # [n_evals]
     returns: np.ndarray  # [n_evals]
-    q_mean: np.ndarray  # [n_evals] (nan where not recorded)
-    mc_return: np.ndarray  # [n_evals]
+    q_mean: np.ndarray  # [n_evals] predicted Q, nan where not recorded (see value_columns)
+    mc_return: np.ndarray  # [n_evals] its discounted MC return
     wall: np.ndarray  # [n_evals] seconds since the run started
     last_evals: int
 
@@ -74,6 +76,23 @@ def _read_jsonl(path: str) -> list[dict]:
                 except json.JSONDecodeError:
                     break  # a torn last line of a killed run
     return rows
+
+
+def value_columns(dirpath: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted Q and MC return per evaluation, over the steps of the recorded episode whose
+    MC return is nearly complete (ira.evaluation.value_gap): from evals.jsonl's eval/head_*
+    keys, else from a values.jsonl written by `tools/replay_mcap.py values RUN --jsonl`
+    (runs from before those keys existed), else nan. Whole-episode means are not used: their
+    MC returns are cut short near the time limit."""
+    if any("eval/head_q" in r for r in rows):
+        return (np.array([float(r.get("eval/head_q", np.nan)) for r in rows]),
+                np.array([float(r.get("eval/head_mc_return", np.nan)) for r in rows]))
+    path = os.path.join(dirpath, "values.jsonl")
+    by_step = {v["step"]: v for v in _read_jsonl(path) if v.get("index", 0) == 0} \
+        if os.path.exists(path) else {}
+    return (np.array([float(by_step.get(r["step"], {}).get("head_q", np.nan)) for r in rows]),
+            np.array([float(by_step.get(r["step"], {}).get("head_mc_return", np.nan))
+                      for r in rows]))
 
 
 def find_runs(roots: list[str], max_frames: int | None = None,
@@ -106,12 +125,12 @@ def find_runs(roots: list[str], max_frames: int | None = None,
             def col(key, rows=rows):
                 return np.array([float(r.get(key, np.nan)) for r in rows])
 
+            q, mc = value_columns(dirpath, rows)
             runs.append(Run(
                 path=dirpath, task=f"{config['env']['domain']}-{config['env']['task']}",
                 method=os.path.basename(os.path.dirname(dirpath)) or config["algorithm"],
-                seed=seed, frames=col("frame"), returns=col("eval/return"),
-                q_mean=col("eval/q_mean"), mc_return=col("eval/mc_return_mean"),
-                wall=col("wall"), last_evals=config.get("score_last_evals", 10)))
+                seed=seed, frames=col("frame"), returns=col("eval/return"), q_mean=q,
+                mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10)))
     if not runs:
         raise SystemExit(f"error: no runs (config.json + evals.jsonl) under {', '.join(roots)}")
     return runs
@@ -311,39 +330,57 @@ def plot_curves(groups, out: str, anchors: bool = True) -> list[str]:
     return paths
 
 
-def plot_overestimation(groups, out: str, methods: list[str] | None = None) -> str | None:
-    """Predicted Q vs discounted MC return over training per task, for `methods` (all if
-    None; the paper compares TD3 with d = 1 and IRA, e.g. ["td3-d1", "ira"])."""
+def plot_overestimation(groups, out: str, methods: list[str] | None = None
+                        ) -> list[list[str]]:
+    """overestimation.png: predicted Q vs discounted MC return over training per task, for
+    `methods` (all if None; the paper compares TD3 with d = 1 and IRA, e.g. ["td3-d1",
+    "ira"]), mean over the seeds that recorded them (`value_columns`). Returns the rows of
+    overestimation.md: per task and method, the mean relative gap (Q - MC) / MC over the
+    evaluations of the second half of training."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if methods is not None:
-        groups = {t: {m: rs for m, rs in g.items() if m in methods} for t, g in groups.items()}
-    tasks = [t for t in sorted(groups) if any(
-        np.isfinite(r.q_mean).any() for rs in groups[t].values() for r in rs)]
-    if not tasks:
-        return None
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for i, m in enumerate(sorted(groups[task])):
-            rs = groups[task][m]
+    rows = []
+    panels = {}
+    for task in sorted(groups):
+        for m in sorted(groups[task]):
+            if methods is not None and m not in methods:
+                continue
+            rs = [r for r in groups[task][m] if np.isfinite(r.q_mean).any()]
+            for r in groups[task][m]:
+                if r not in rs:
+                    print(f"overestimation: {r.path} has no Q/MC values (run `tools/replay_mcap"
+                          f".py values RUN --jsonl RUN/values.jsonl` on its recordings)",
+                          file=sys.stderr)
+            if not rs:
+                continue
             n = min(len(r.frames) for r in rs)
-            frames = rs[0].frames[:n]
-            q = np.nanmean(np.stack([r.q_mean[:n] for r in rs]), 0)
-            g = np.nanmean(np.stack([r.mc_return[:n] for r in rs]), 0)
-            ax.plot(frames, q, color=f"C{i}", label=f"{m}: predicted Q")
-            ax.plot(frames, g, color=f"C{i}", ls="--", label=f"{m}: MC return")
-        ax.set_title(f"{task}: overestimation (recorded eval episode)")
+            q = np.stack([r.q_mean[:n] for r in rs])
+            g = np.stack([r.mc_return[:n] for r in rs])
+            panels.setdefault(task, []).append((m, rs[0].frames[:n], q, g))
+            late = slice(n // 2, n)
+            rel = (q[:, late] - g[:, late]) / np.abs(g[:, late])
+            rows.append([task, m, f"{np.nanmean(rel) * 100:+.1f} %", str(len(rs)),
+                         f"{int(rs[0].frames[n // 2]):,}-{int(rs[0].frames[n - 1]):,}"])
+    if not panels:
+        return rows
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    for ax, (task, lines) in zip(axes[0], panels.items()):
+        for i, (m, frames, q, g) in enumerate(lines):
+            ax.plot(frames, np.nanmean(q, 0), color=f"C{i}",
+                    label=f"{m}: predicted Q (n={len(q)})")
+            ax.plot(frames, np.nanmean(g, 0), color=f"C{i}", ls="--", label=f"{m}: MC return")
+        ax.set_title(f"{task}: predicted Q vs MC return\n(recorded eval episode, steps with a "
+                     "nearly complete MC return)", fontsize=9)
         ax.set_xlabel("simulator frames")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = os.path.join(out, "overestimation.png")
-    fig.savefig(path, dpi=120)
+    fig.savefig(os.path.join(out, "overestimation.png"), dpi=120)
     plt.close(fig)
-    return path
+    return rows
 
 
 def runtime_table(groups) -> tuple[list[str], list[list[str]]]:
@@ -437,7 +474,16 @@ def main() -> None:
     if over and not set(over) <= known:
         raise SystemExit(f"error: --overestimation names {', '.join(sorted(set(over) - known))}"
                          f", which no run has: choose from {', '.join(sorted(known))}")
-    plot_overestimation(groups, a.out, over)
+    orows = plot_overestimation(groups, a.out, over)
+    if orows:
+        text = ("Predicted Q (min over critics) vs discounted MC return on the recorded "
+                "evaluation episode, over its steps with a nearly complete MC return (tail "
+                "weight gamma^(T-t) <= 0.05); mean of (Q - MC) / MC over the evaluations in "
+                "the second half of each run (negative: underestimation).\n\n"
+                + markdown(["task", "method", "(Q - MC) / MC", "runs", "frames"], orows))
+        with open(os.path.join(a.out, "overestimation.md"), "w") as f:
+            f.write(text)
+        print(text)
     rh, rr = runtime_table(groups)
     rt = markdown(rh, rr)
     with open(os.path.join(a.out, "runtime.md"), "w") as f:

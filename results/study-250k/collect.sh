@@ -9,6 +9,12 @@ for d in runs/study/*/*/seed*; do
   for f in config.json evals.jsonl meta.json summary.json metrics.jsonl stdout.log; do
     if [ -f "$d/$f" ]; then cp "$d/$f" "$out/runs/$rel/$f"; fi
   done
+  # Q vs MC return over the recorded episodes' steps with a nearly complete MC return, for
+  # runs started before evals.jsonl carried eval/head_* (read by report.py's value_columns)
+  if [ -d "$d/mcap" ]; then
+    .venv/bin/python tools/replay_mcap.py values "$d" --jsonl "$out/runs/$rel/values.jsonl" \
+      > /dev/null
+  fi
 done
 # report/: finished runs only (all 250k frames); report-all/: also the runs in progress that
 # passed 100k frames (curves are drawn over the frames every run of a method has).
