@@ -71,6 +71,7 @@ def test_report_aggregates_only_tasks_every_method_has(tmp_path):
         fake_run(root, "cheetah-run", "td3", seed, [10, 20, 30, 40])
         fake_run(root, "cheetah-run", "ira", seed, [10, 30, 50, 60])
         fake_run(root, "walker-walk", "td3", seed, [100, 200, 300, 300])  # no ira yet
+    fake_run(root, "cheetah-run", "ira", 2, [10, 30, 50, 60])  # a third ira seed counts too
     out = tmp_path / "report"
     p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
                         "--reps", "100", "--no_anchors"], cwd=ROOT, capture_output=True,
@@ -80,8 +81,8 @@ def test_report_aggregates_only_tasks_every_method_has(tmp_path):
     assert "| Avg (normalized; 1 of 2 tasks: those with every method) | 100.0 | 0.0 |" in \
         (out / "table.md").read_text()
     agg = (out / "aggregates.md").read_text()
-    assert "tasks: cheetah-run;" in agg and "left out (not every method has runs): walker-walk" \
-        in agg
+    assert "tasks: cheetah-run; seeds per task: ira 3, td3 2;" in agg
+    assert "left out (not every method has runs): walker-walk" in agg
     assert "| td3 | 0.035 [" in agg  # (30+40)/2 / 1000, walker's 300 not mixed in
 
 

@@ -206,21 +206,22 @@ def markdown(header: list[str], rows: list[list[str]]) -> str:
 
 
 # ---------------------------------------------------------------- rliable
-def aggregates(groups, reps: int = 2000) -> tuple[dict, dict, list[str], int]:
+def aggregates(groups, reps: int = 2000) -> tuple[dict, dict, list[str], dict[str, int]]:
     """IQM / mean / median of score / 1000 over (seeds x tasks), with 95 % stratified
     bootstrap CIs, over the tasks every method has (`complete_tasks`). rliable needs the
-    same number of runs per task, so each method uses its first n seeds on every task,
-    n = its smallest seed count there. Returns (point, ci, tasks used, n)."""
+    same number of runs on every task of a method, so each method uses its first n seeds
+    (by seed) on every task, n = its smallest seed count there. Returns (point, ci, tasks
+    used, n per method)."""
     from rliable import library as rly
     from rliable import metrics
 
     tasks = complete_tasks(groups)
     if not tasks:
-        return {}, {}, [], 0
+        return {}, {}, [], {}
     methods = sorted({m for t in groups.values() for m in t})
-    n = min(len(groups[t][m]) for t in tasks for m in methods)
+    n = {m: min(len(groups[t][m]) for t in tasks) for m in methods}
     scores = {m: np.array([[r.score() / 1000.0
-                            for r in sorted(groups[t][m], key=lambda r: r.seed)[:n]]
+                            for r in sorted(groups[t][m], key=lambda r: r.seed)[:n[m]]]
                            for t in tasks]).T for m in methods}
 
     def agg(x):
@@ -458,8 +459,8 @@ def main() -> None:
                      for j in range(3)]
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         text = ("rliable aggregates of score / 1000 over tasks x seeds, 95% stratified "
-                f"bootstrap CIs ({a.reps} resamples); tasks: {', '.join(used)}; {n} seeds "
-                "per task and method"
+                f"bootstrap CIs ({a.reps} resamples); tasks: {', '.join(used)}; seeds per "
+                "task: " + ", ".join(f"{m} {k}" for m, k in sorted(n.items()))
                 + (f"; left out (not every method has runs): {', '.join(left)}" if left else "")
                 + ".\n\n" + "\n".join(lines) + "\n")
         with open(os.path.join(a.out, "aggregates.md"), "w") as f:
