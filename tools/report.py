@@ -304,24 +304,26 @@ def plot_curves(groups, out: str, anchors: bool = True) -> list[str]:
 
     paths = []
     for task in sorted(groups):
-        fig, ax = plt.subplots(figsize=(6.5, 4))
+        fig, ax = plt.subplots(figsize=(9, 4))
         max_frame = 0.0
-        for m in sorted(groups[task]):
+        for i, m in enumerate(sorted(groups[task])):
             frames, mean, std = mean_curve(groups[task][m])
             max_frame = max(max_frame, frames[-1])
-            ax.plot(frames, mean, label=f"{m} (n={len(groups[task][m])})")
-            ax.fill_between(frames, mean - std / 2, mean + std / 2, alpha=0.25)
-        if anchors:
-            for i, (alg, pts) in enumerate(sorted(load_anchors(task).items())):
+            ax.plot(frames, mean, color=f"C{i}", label=f"{m} (n={len(groups[task][m])})")
+            ax.fill_between(frames, mean - std / 2, mean + std / 2, color=f"C{i}", alpha=0.25)
+        if anchors:  # greys with one marker each, so they never look like one of ours
+            published = sorted(load_anchors(task).items())
+            for i, (alg, pts) in enumerate(published):
                 pts = [(x, y) for x, y in pts if x <= max_frame * 1.05]
                 if pts:
                     xs, ys = zip(*sorted(pts))
-                    ax.scatter(xs, ys, marker="x", s=25, color=f"C{(i + 3) % 10}",
+                    ax.scatter(xs, ys, marker="xv^<>sDP*hp+"[i % 12], s=28,
+                               color=str(0.15 + 0.45 * i / max(len(published) - 1, 1)),
                                label=f"{alg} (other impl.)")
         ax.set_xlabel("simulator frames")
         ax.set_ylabel("evaluation return")
         ax.set_title(f"{task}: mean over seeds, band = half a std")
-        ax.legend(fontsize=7, ncol=2)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # off the data
         ax.grid(alpha=0.3)
         fig.tight_layout()
         path = os.path.join(out, f"curves_{task}.png")
