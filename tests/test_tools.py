@@ -119,6 +119,32 @@ def test_report_overestimation_methods(tmp_path):
         "error: --overestimation names td3d1, which no run has: choose from ira, td3-d1")
 
 
+def test_report_ira_diagnostics_from_metrics(tmp_path):
+    root = tmp_path / "runs"
+    for seed, share in ((0, 0.2), (1, 0.4)):
+        d = fake_run(root, "cheetah-run", "ira", seed, [10, 20, 30, 40])
+        with open(d / "metrics.jsonl", "w") as f:
+            for i in range(20):  # the last 10 % of 20 rows: the last 2
+                f.write(json.dumps({"step": 1000 * i, "frame": 2000 * i, "train/td_loss": 1.0,
+                                    "ira/opt_is_nearest": share if i >= 18 else 0.9,
+                                    "train/mu": 1.0 - i / 20}) + "\n")
+    fake_run(root, "cheetah-run", "td3", 0, [10, 20, 30, 40])  # no metrics: no row
+    out = tmp_path / "report"
+    p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
+                        "--reps", "50", "--no_anchors"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    table = (out / "diagnostics.md").read_text().splitlines()
+    header = [c.strip() for c in table[2].strip("|").split("|")]
+    [row] = [[c.strip() for c in ln.strip("|").split("|")] for ln in table[4:]]
+    values = dict(zip(header, row))
+    assert values["method"] == "ira" and values["seeds"] == "2"
+    assert values["ira/opt_is_nearest"] == "0.3"  # (0.2 + 0.4) / 2 over the tail
+    assert values["train/mu"] == "0.075"  # mean of 1 - 18/20 and 1 - 19/20
+    assert values["ira/distance_mean"] == "nan"  # not logged
+    assert (out / "diagnostics_cheetah-run.png").stat().st_size > 0
+
+
 def test_report_refuses_empty_input(tmp_path):
     p = subprocess.run([sys.executable, "tools/report.py", str(tmp_path), "--out",
                         str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)

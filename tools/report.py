@@ -22,6 +22,9 @@ groups them by task (domain-task) and method (the run directory's parent name, e
 - anchors_at_frames.md: the published results at those frames (interpolated between
   published frames where needed, and marked so);
 - runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
+- diagnostics.md / diagnostics_<task>.png: for methods with retrieval, the per-update
+  metrics over training (neighbours' target-Q spread, how often a_opt is the nearest one,
+  distances, GAG/RDE/TD loss terms, mu), from each run's metrics.jsonl;
 - overestimation.png / .md: predicted Q (min over critics, on the recorded evaluation
   episode) and its discounted Monte-Carlo return over training, per method, over the
   episode's steps whose MC return is nearly complete (`value_columns`), and the mean
@@ -386,6 +389,73 @@ def plot_overestimation(groups, out: str, methods: list[str] | None = None
     return rows
 
 
+DIAGNOSTICS = [  # (title, [(metric key, label)]) per panel of diagnostics_<task>.png
+    ("neighbours' target-Q spread (max - min over k) vs Q (log scale)",
+     [("ira/neighbour_q_spread", "spread"), ("train/q1", "Q1 (train batch)")]),
+    ("a_opt is the nearest neighbour (share of states)", [("ira/opt_is_nearest", "share")]),
+    ("L-inf distances", [("ira/distance_mean", "mean over k"), ("ira/distance_kth", "k-th"),
+                         ("ira/pi_minus_opt", "|pi(s) - a_opt| (mean abs)")]),
+    ("loss terms", [("train/gag_loss", "GAG"), ("train/rde_loss", "RDE"),
+                    ("train/td_loss", "TD")]),
+    ("mu", [("train/mu", "mu")]),
+]
+
+
+def read_metrics(run: Run) -> dict[str, np.ndarray]:
+    """A run's metrics.jsonl as columns over the rows that have train/* values."""
+    path = os.path.join(run.path, "metrics.jsonl")
+    rows = [r for r in _read_jsonl(path) if "train/td_loss" in r] if os.path.exists(path) else []
+    keys = {k for r in rows for k in r}
+    return {k: np.array([float(r.get(k, np.nan)) for r in rows]) for k in keys}
+
+
+def ira_diagnostics(groups, out: str) -> list[list[str]]:
+    """diagnostics_<task>.png for the methods that log retrieval metrics (ira/*): the
+    neighbours' Q spread, how often a_opt is the nearest one, distances, loss terms and mu
+    over training, mean over seeds. Returns the rows of diagnostics.md (each metric's mean
+    over the last 10 % of the logged updates, mean over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for task in sorted(groups):
+        per_method = {}
+        for m in sorted(groups[task]):
+            cols = [c for c in map(read_metrics, groups[task][m]) if "ira/opt_is_nearest" in c]
+            if cols:
+                n = min(len(c["frame"]) for c in cols)
+                per_method[m] = (cols[0]["frame"][:n], {
+                    key: np.nanmean(np.stack([c.get(key, np.full(n, np.nan))[:n]
+                                              for c in cols]), 0)
+                    for _, panel in DIAGNOSTICS for key, _ in panel}, len(cols))
+        if not per_method:
+            continue
+        fig, axes = plt.subplots(1, len(DIAGNOSTICS), figsize=(4.2 * len(DIAGNOSTICS), 3.6))
+        for ax, (title, panel) in zip(axes, DIAGNOSTICS):
+            for i, (m, (frames, values, seeds)) in enumerate(per_method.items()):
+                for j, (key, label) in enumerate(panel):
+                    ax.plot(frames, values[key], color=f"C{i}", ls=("-", "--", ":")[j],
+                            label=f"{m} (n={seeds}): {label}")
+            ax.set_title(title, fontsize=8)
+            if "log scale" in title:
+                ax.set_yscale("log")
+            ax.set_xlabel("simulator frames", fontsize=8)
+            ax.legend(fontsize=6)
+            ax.grid(alpha=0.3)
+        fig.suptitle(f"{task}: retrieval diagnostics, mean over seeds", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, f"diagnostics_{task}.png"), dpi=110)
+        plt.close(fig)
+        for m, (frames, values, seeds) in per_method.items():
+            tail = slice(int(len(frames) * 0.9), len(frames))
+            rows.append([task, m, str(seeds)] + [
+                f"{np.nanmean(values[key][tail]):.3g}" for _, panel in DIAGNOSTICS
+                for key, _ in panel])
+    return rows
+
+
 def runtime_table(groups) -> tuple[list[str], list[list[str]]]:
     per = collections.defaultdict(list)
     for task in groups:
@@ -487,6 +557,14 @@ def main() -> None:
         with open(os.path.join(a.out, "overestimation.md"), "w") as f:
             f.write(text)
         print(text)
+    drows = ira_diagnostics(groups, a.out)
+    if drows:
+        keys = [key for _, panel in DIAGNOSTICS for key, _ in panel]
+        with open(os.path.join(a.out, "diagnostics.md"), "w") as f:
+            f.write("Retrieval diagnostics (per-update metrics, `metrics.jsonl`): each "
+                    "metric's mean over the last 10 % of the logged updates, mean over seeds; "
+                    "curves in diagnostics_<task>.png.\n\n"
+                    + markdown(["task", "method", "seeds", *keys], drows))
     rh, rr = runtime_table(groups)
     rt = markdown(rh, rr)
     with open(os.path.join(a.out, "runtime.md"), "w") as f:
