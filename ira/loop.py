@@ -174,10 +174,11 @@ class Trainer:
                   "eval/seconds": time.time() - t0}
         rec = result.records[0] if result.records else None
         if rec is not None:  # the overestimation gap on the recorded episode
-            values["eval/q_mean"] = float(rec.q.min(axis=1).mean())
+            min_q = rec.q.min(axis=1)
+            values["eval/q_mean"] = float(min_q.mean())
             values["eval/mc_return_mean"] = float(rec.mc_return.mean())
-            values["eval/overestimation"] = float((rec.q.min(axis=1) - rec.mc_return).mean())
-            gap = value_gap(rec.q.min(axis=1), rec.mc_return, rec.discount, c.agent.discount)
+            values["eval/overestimation"] = float((min_q - rec.mc_return).mean())
+            gap = value_gap(min_q, rec.mc_return, rec.discount, c.agent.discount)
             if gap is not None:  # only the steps whose MC return is nearly complete
                 values.update({f"eval/head_{k}": v for k, v in gap.items()})
         self.logger.scalars(clock, values)
