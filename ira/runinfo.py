@@ -1,4 +1,5 @@
-"""Run metadata: what produced a run directory (commit, packages, machine)."""
+"""Run metadata: what produced a run directory (commit, packages, machine), and reading
+its JSONL files back."""
 
 from __future__ import annotations
 
@@ -61,3 +62,18 @@ def earlier_starts(meta_path: str, resumed_at_step: int) -> list[dict]:
     starts.append({k: old.get(k) for k in ("commit", "command", "started")})
     starts[-1]["next_start_resumed_at_step"] = resumed_at_step
     return starts
+
+
+def read_jsonl(path: str) -> list[dict]:
+    """The rows of a run's JSONL file (evals.jsonl, metrics.jsonl), up to a torn last line
+    that a killed run may leave."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line:
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    break
+    return rows

@@ -47,6 +47,10 @@ import sys
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+from ira.runinfo import read_jsonl  # noqa: E402
+
 ANCHORS = [os.path.join(ROOT, "results", "anchors", name)
            for name in ("dmc_published.csv", "td3_informal.csv")]
 
@@ -68,19 +72,6 @@ class Run:
         return float(np.mean(self.returns[-self.last_evals:]))
 
 
-def _read_jsonl(path: str) -> list[dict]:
-    rows = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if line:
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError:
-                    break  # a torn last line of a killed run
-    return rows
-
-
 def value_columns(dirpath: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """Predicted Q and MC return per evaluation, over the steps of the recorded episode whose
     MC return is nearly complete (ira.evaluation.value_gap): from evals.jsonl's eval/head_*
@@ -91,7 +82,7 @@ def value_columns(dirpath: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarra
         return (np.array([float(r.get("eval/head_q", np.nan)) for r in rows]),
                 np.array([float(r.get("eval/head_mc_return", np.nan)) for r in rows]))
     path = os.path.join(dirpath, "values.jsonl")
-    by_step = {v["step"]: v for v in _read_jsonl(path) if v.get("index", 0) == 0} \
+    by_step = {v["step"]: v for v in read_jsonl(path) if v.get("index", 0) == 0} \
         if os.path.exists(path) else {}
     return (np.array([float(by_step.get(r["step"], {}).get("head_q", np.nan)) for r in rows]),
             np.array([float(by_step.get(r["step"], {}).get("head_mc_return", np.nan))
@@ -113,7 +104,7 @@ def find_runs(roots: list[str], max_frames: int | None = None,
                 continue
             with open(os.path.join(dirpath, "config.json")) as f:
                 config = json.load(f)
-            rows = _read_jsonl(os.path.join(dirpath, "evals.jsonl"))
+            rows = read_jsonl(os.path.join(dirpath, "evals.jsonl"))
             if max_frames is not None:
                 rows = [r for r in rows if r["frame"] <= max_frames]
             if not rows:
@@ -354,9 +345,11 @@ def plot_overestimation(groups, out: str, methods: list[str] | None = None
         for m in sorted(groups[task]):
             if methods is not None and m not in methods:
                 continue
-            rs = [r for r in groups[task][m] if np.isfinite(r.q_mean).any()]
+            rs = []
             for r in groups[task][m]:
-                if r not in rs:
+                if np.isfinite(r.q_mean).any():
+                    rs.append(r)
+                else:
                     print(f"overestimation: {r.path} has no Q/MC values (run `tools/replay_mcap"
                           f".py values RUN --jsonl RUN/values.jsonl` on its recordings)",
                           file=sys.stderr)
@@ -404,7 +397,7 @@ DIAGNOSTICS = [  # (title, [(metric key, label)]) per panel of diagnostics_<task
 def read_metrics(run: Run) -> dict[str, np.ndarray]:
     """A run's metrics.jsonl as columns over the rows that have train/* values."""
     path = os.path.join(run.path, "metrics.jsonl")
-    rows = [r for r in _read_jsonl(path) if "train/td_loss" in r] if os.path.exists(path) else []
+    rows = [r for r in read_jsonl(path) if "train/td_loss" in r] if os.path.exists(path) else []
     keys = {k for r in rows for k in r}
     return {k: np.array([float(r.get(k, np.nan)) for r in rows]) for k in keys}
 

@@ -27,6 +27,10 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+from ira.runinfo import read_jsonl  # noqa: E402
+
 TASK_FILES = {  # short name -> config file
     "cheetah": "cheetah", "hopper": "hopper", "walker": "walker", "quadruped": "quadruped",
     "humanoid": "humanoid", "reacher": "reacher", "cartpole_two_poles": "cartpole_two_poles",
@@ -66,16 +70,7 @@ class Job:
     def progress(self) -> list[dict]:
         """The last two complete rows of the run's evals.jsonl (fewer if it has fewer)."""
         path = os.path.join(self.workdir, "evals.jsonl")
-        if not os.path.exists(path):
-            return []
-        rows = []
-        with open(path) as f:
-            for line in f:
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError:  # a killed run's torn last line
-                    pass
-        return rows[-2:]
+        return read_jsonl(path)[-2:] if os.path.exists(path) else []
 
     def status_row(self) -> str:
         """One line: state, last evaluation (step, frames, return), speed and time left."""
@@ -143,7 +138,6 @@ def make_jobs(root: str, tasks: list[str], algorithms: list[str], seeds: list[in
         if task not in TASK_FILES:
             raise SystemExit(f"error: unknown task {task!r}: choose from {', '.join(TASK_FILES)}")
         cfg_path = os.path.join("configs", f"{TASK_FILES[task]}.py")
-        sys.path.insert(0, ROOT)
         import importlib
 
         mod = importlib.import_module(f"configs.{TASK_FILES[task]}")
