@@ -80,6 +80,12 @@ class Agent:
         self.index = index
         if self.uses_retrieval and (action_buffer is None or index is None):
             raise ValueError(f"{config.algorithm} needs an action buffer and a retrieval index")
+        self.backend = agent.backend
+        self._native = None
+        if self.backend == "native":
+            from ira.native_td3 import NativeTD3
+
+            self._native = NativeTD3(self)
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -131,6 +137,8 @@ class Agent:
         """One gradient update on `batch`; returns detached scalar metrics if asked."""
         obs, action = batch.obs, batch.action
         update_actor = (self.num_updates + 1) % self.policy_delay == 0
+        if self._native is not None:
+            return self._update_native(batch, update_actor, want_metrics)
         guided = (self.uses_retrieval and self.num_updates >= self.warmup_updates
                   and self.action_buffer.size > self.k)
         need_pi = update_actor or guided
@@ -216,6 +224,23 @@ class Agent:
                     m["ira/neighbour_q_mean"] = tq.mean()
                     m["ira/neighbour_q_spread"] = (tq.max(1).values - tq.min(1).values).mean()
                     m["ira/opt_is_nearest"] = (retrieved["opt"] == 0).float().mean()
+        return m
+
+    def _update_native(self, batch: Batch, update_actor: bool,
+                       want_metrics: bool) -> dict[str, torch.Tensor] | None:
+        """The same update as above for plain TD3/DDPG, in ira/_td3.c (agent.backend)."""
+        noise = torch.randn(batch.action.shape, generator=self.generator, device=self.device)
+        values = self._native.update(batch, noise, update_actor)
+        self.num_updates += 1
+        if not want_metrics:
+            return None
+        v = values.clone()
+        m = {"train/critic_loss": v[0], "train/td_loss": v[0], "train/q1": v[1],
+             "train/target_q": v[3]}
+        if self.critic.num_members > 1:
+            m["train/q2"] = v[2]
+        if update_actor:
+            m["train/actor_loss"] = v[4]
         return m
 
     # ------------------------------------------------------------------ state

@@ -44,7 +44,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 BUDGET_KEYS = ("num_steps",)
 BUDGET_PREFIXES = ("logging.",)
 
+# Fields added after runs were started, with the value that reproduces the code before
+# them: a checkpointed config without one of them reads as having that value.
+ADDED_KEYS: dict[str, Any] = {"agent.backend": "torch"}
+
 _CHOICES = {
+    "agent.backend": ("torch", "native"),
     "ira.metric": ("linf", "l1", "l2"),
     "ira.retrieval_backend": ("auto", "native", "torch"),
     "ira.representation": ("rde", "infonce", "none"),
@@ -154,14 +159,29 @@ def validate(config: config_dict.ConfigDict) -> None:
         if k + 1 > n:
             raise ConfigError(f"ira.k={k} needs an action buffer of at least k+1 actions, but "
                               f"ira.buffer_size={n}: raise --config.ira.buffer_size")
+    if config.agent.backend == "native" and (spec.retrieval or spec.peer):
+        raise ConfigError(f"agent.backend=native runs plain TD3/DDPG only, not "
+                          f"{config.algorithm}: set --config.agent.backend=torch")
     if config.start_steps >= config.num_steps:
         raise ConfigError(f"start_steps ({config.start_steps}) must be below num_steps "
                           f"({config.num_steps}), or nothing is learnt: lower --config.start_steps")
 
 
+def with_added_keys(saved: dict) -> dict:
+    """A checkpointed config dict with the fields added since (ADDED_KEYS) filled in."""
+    saved = json.loads(json.dumps(saved))  # a deep copy
+    for path, value in ADDED_KEYS.items():
+        *parents, leaf = path.split(".")
+        node = saved
+        for part in parents:
+            node = node.setdefault(part, {})
+        node.setdefault(leaf, value)
+    return saved
+
+
 def with_budget(saved: dict, new: config_dict.ConfigDict) -> config_dict.ConfigDict:
     """The checkpointed (resolved) config with the budget keys taken from `new`."""
-    merged = config_dict.ConfigDict(saved, type_safe=True)
+    merged = config_dict.ConfigDict(with_added_keys(saved), type_safe=True)
     for path in BUDGET_KEYS:
         _set(merged, path, get(new, path))
     with merged.unlocked():

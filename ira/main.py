@@ -153,7 +153,8 @@ def main(argv: list[str]) -> None:
         resume_state = None
         if ckpt.exists(workdir) and not _FRESH.value:
             resume_state = ckpt.load(workdir)
-            saved_raw = configlib.json.loads(resume_state["config_raw"])
+            saved_raw = configlib.with_added_keys(
+                configlib.json.loads(resume_state["config_raw"]))
             diff = configlib.differing_keys(saved_raw, raw_config)
             if diff:
                 raise UsageError(

@@ -26,6 +26,11 @@ class FlatAdam:
         self._denom = torch.empty_like(params)
         self.steps = 0
 
+    def step_scalars(self) -> tuple[float, float]:
+        """(-lr / (1 - beta1^t), sqrt(1 - beta2^t)) for the current step count t."""
+        bias1 = 1.0 - self.beta1 ** self.steps
+        return -self.lr / bias1, math.sqrt(1.0 - self.beta2 ** self.steps)
+
     @torch.no_grad()
     def step(self, grad: torch.Tensor) -> None:
         """Applies one Adam step for the gradient `grad` [P]."""
@@ -33,10 +38,9 @@ class FlatAdam:
         b1, b2 = self.beta1, self.beta2
         self.exp_avg.lerp_(grad, 1.0 - b1)
         self.exp_avg_sq.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
-        bias1 = 1.0 - b1 ** self.steps
-        bias2_sqrt = math.sqrt(1.0 - b2 ** self.steps)
+        step_size, bias2_sqrt = self.step_scalars()
         torch.sqrt(self.exp_avg_sq, out=self._denom).div_(bias2_sqrt).add_(self.eps)
-        self.params.addcdiv_(self.exp_avg, self._denom, value=-self.lr / bias1)
+        self.params.addcdiv_(self.exp_avg, self._denom, value=step_size)
 
     def state_dict(self) -> dict:
         return {"exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone(),

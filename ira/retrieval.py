@@ -84,27 +84,22 @@ reads the neighbours from it. backend="torch" is never chosen silently:
 "auto" means native on the CPU and torch on a GPU, and a failed native build raises.
 
 Build: ira/_knn.c is compiled on first use with the system gcc (-O3 -march=native) into a
-cache directory ($XDG_CACHE_HOME/ira, else ~/.cache/ira, else a temporary directory), under a
-name keyed by the source, flags, compiler and CPU; it is written to a temporary file and
-renamed into place, so concurrent processes are safe.
+cache directory, keyed by source, flags, compiler and CPU, safely for concurrent processes
+(ira/native.py).
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
-import hashlib
-import os
-import platform
-import subprocess
-import tempfile
-import threading
 from pathlib import Path
 from typing import Literal
 
 import torch
 
+from ira import native
 from ira.buffers import ActionBuffer, DeviceMirror
+from ira.native import NativeBuildError  # noqa: F401  (raised by load_native)
 
 Metric = Literal["linf", "l1", "l2"]
 Backend = Literal["auto", "native", "torch"]
@@ -228,110 +223,11 @@ def brute_force_knn(data: torch.Tensor, queries: torch.Tensor, k: int,
 # --------------------------------------------------------------------------- native build
 
 
-class NativeBuildError(RuntimeError):
-    """The native kernel could not be compiled or loaded."""
-
-
-_lib_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-
-
-def _cache_dir() -> Path:
-    """A writable cache directory: $XDG_CACHE_HOME/ira, ~/.cache/ira, else a temp dir."""
-    candidates = []
-    xdg = os.environ.get("XDG_CACHE_HOME", "")
-    if xdg and os.path.isabs(xdg):
-        candidates.append(Path(xdg) / "ira")
-    home = os.environ.get("HOME", "")
-    if home and os.path.isabs(home):
-        candidates.append(Path(home) / ".cache" / "ira")
-    uid = os.getuid() if hasattr(os, "getuid") else 0
-    candidates.append(Path(tempfile.gettempdir()) / f"ira-cache-{uid}")
-    for path in candidates:
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError:
-            continue
-        if os.access(path, os.W_OK | os.X_OK):
-            return path
-    raise NativeBuildError(
-        f"no writable cache directory for the native k-NN kernel (tried "
-        f"{', '.join(map(str, candidates))}): set XDG_CACHE_HOME, or pass backend='torch'")
-
-
-def _cpu_signature() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
-    keep = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))][:2]
-    return "\n".join(keep)
-
-
-def _compile(flags: list[str], out: Path) -> None:
-    cmd = ["gcc", *flags, "-shared", "-fPIC", "-pthread", str(_SOURCE), "-o", str(out), "-lm"]
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    except FileNotFoundError as exc:
-        raise NativeBuildError(
-            "gcc was not found: install it (apt-get install gcc) to build the native k-NN "
-            "kernel, or pass backend='torch'") from exc
-    if proc.returncode != 0:
-        raise NativeBuildError(f"compiling the native k-NN kernel failed ({' '.join(cmd)}):\n"
-                               f"{proc.stderr.strip()}\nfix the compiler setup or pass "
-                               "backend='torch'")
-
-
-def _gcc_version() -> str:
-    try:
-        return subprocess.run(["gcc", "--version"], capture_output=True, text=True,
-                              timeout=60).stdout.splitlines()[0]
-    except (OSError, IndexError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def load_native() -> ctypes.CDLL:
-    """Compiles (once per source/flags/compiler/CPU, cached on disk) and loads the kernel."""
-    global _lib
-    with _lib_lock:
-        if _lib is not None:
-            return _lib
-        source = _SOURCE.read_bytes()
-        base_flags = ["-O3", "-g", "-std=gnu11", "-ffp-contract=off", "-fno-math-errno"]
-        gcc = _gcc_version()
-        cache = _cache_dir()
-        last_error: Exception | None = None
-        for flags in (base_flags + ["-march=native"], base_flags):
-            key = hashlib.sha256(b"\0".join(
-                [source, " ".join(flags).encode(), gcc.encode(), _cpu_signature().encode()]
-            )).hexdigest()[:20]
-            target = cache / f"knn-{key}.so"
-            if not target.exists():
-                fd, tmp = tempfile.mkstemp(prefix=f".knn-{key}-", suffix=".so", dir=cache)
-                os.close(fd)
-                try:
-                    _compile(flags, Path(tmp))
-                    os.replace(tmp, target)  # atomic: concurrent builders all succeed
-                except NativeBuildError as exc:
-                    last_error = exc
-                    continue
-                finally:
-                    if os.path.exists(tmp):
-                        os.unlink(tmp)
-            try:
-                lib = ctypes.CDLL(str(target))
-            except OSError as exc:
-                last_error = NativeBuildError(f"loading {target} failed: {exc}; delete it "
-                                              "to rebuild, or pass backend='torch'")
-                continue
-            if lib.knn_abi_version() != _ABI:
-                last_error = NativeBuildError(f"{target} has the wrong ABI version; delete it")
-                continue
-            _declare(lib)
-            _lib = lib
-            return lib
-        assert last_error is not None
-        raise last_error
+    """Compiles (once, cached on disk; see ira/native.py) and loads the k-NN kernel."""
+    lib = native.load(_SOURCE, "knn", _ABI, "native k-NN kernel")
+    _declare(lib)
+    return lib
 
 
 def _declare(lib: ctypes.CDLL) -> None:

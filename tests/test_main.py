@@ -87,6 +87,7 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     (["--config=configs/cheetah.py", "--config.ira.k=three"], "ira.k"),
     (["--config=configs/cheetah.py", "--config.ira.k=1"], "ira.k must be >= 2"),
     (["--config=configs/cheetah.py", "--workdir=/etc/hostname/run"], "pass a writable --workdir"),
+    (["--config=configs/cheetah.py", "--config.agent.backend=native"], "agent.backend=torch"),
     (["--config=configs/nope.py"], "nope.py"),
     pytest.param(["--config=configs/cheetah.py", "--device=cuda"], "pass --device=cpu",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="has CUDA")),
@@ -101,9 +102,9 @@ def test_bad_input_is_one_line_and_nonzero(args, match):
 
 
 def test_fresh_moves_old_files_aside(td3_run, tmp_path):
-    workdir = tmp_path / "again"
+    workdir = tmp_path / "again"  # the first run also runs the native update end to end
     first = run_binary(["--config=configs/cartpole_balance.py:ddpg", f"--workdir={workdir}",
-                        *flag_overrides(num_steps=200)])
+                        *flag_overrides(num_steps=200), "--config.agent.backend=native"])
     assert first.returncode == 0, first.stderr[-2000:]
     again = run_binary(["--config=configs/cartpole_balance.py:ddpg", f"--workdir={workdir}",
                         "--fresh", *flag_overrides(num_steps=200)])

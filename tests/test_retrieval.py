@@ -19,7 +19,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ira import retrieval
+from ira import native, retrieval
 from ira.buffers import ActionBuffer
 from ira.retrieval import KNNIndex, KNNResult, brute_force_knn
 
@@ -372,10 +372,10 @@ def test_non_finite_buffer_actions_are_refused():
 def test_cache_dir_falls_back_when_home_is_unusable(monkeypatch, tmp_path):
     monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
     monkeypatch.setenv("HOME", "")
-    path = retrieval._cache_dir()
+    path = native.cache_dir()
     assert path.is_dir() and os.access(path, os.W_OK)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    assert retrieval._cache_dir() == tmp_path / "cache" / "ira"
+    assert native.cache_dir() == tmp_path / "cache" / "ira"
 
 
 def test_native_build_from_a_clean_home_by_two_processes_at_once(tmp_path):

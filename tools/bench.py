@@ -3,7 +3,8 @@ r"""Update-step timings against their arithmetic floors (and the retrieval table
   python tools/bench.py --out bench/update.json            # updates only (~3 min)
   python tools/bench.py --out bench/update.json --retrieval  # plus tools/bench_retrieval.py
 
-For each update kind (TD3 with d=2, TD3 with d=1, IRA) at the observation/action sizes of
+For each update kind (TD3 with d=2, TD3 with d=1, IRA; a "_native" suffix runs TD3 with
+`agent.backend = "native"`, ira/_td3.c) at the observation/action sizes of
 cheetah (17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))` on random
 data (IRA also adds one action to its explored-action buffer per update, as in training, so
 the retrieval index upkeep is included), counts the update's matmul FLOPs from the layer
@@ -60,6 +61,7 @@ def update_macs(obs: int, act: int, kind: str, k: int = K, batch: int = B,
         # backward (weights + inputs of layers 2..)
         "actor fwd+bwd (via Q1)": batch * (a_f + c_f + c_f + a_f + a_in_grad),
     }
+    kind = kind.removesuffix("_native")  # same FLOPs on either backend
     if kind == "td3_d2":
         parts["actor fwd+bwd (via Q1)"] /= 2
     if kind == "ira":
@@ -86,10 +88,14 @@ def matmul_gflops(repeats: int = 200) -> float:
 
 # ---------------------------------------------------------------- timing
 def build(kind: str, obs: int, act: int, data: str = "saturated"):
+    native = kind.endswith("_native")
+    kind = kind.removesuffix("_native")
     algorithm = {"td3_d2": "td3", "td3_d1": "td3", "ira": "ira"}[kind]
     c = base.get_config(algorithm=algorithm)
     if kind == "td3_d1":
         c.agent.policy_delay = 1
+    if native:
+        c.agent.backend = "native"
     c.num_steps = 10**7
     c = configlib.resolve(c)
     g = torch.Generator().manual_seed(0)
@@ -139,7 +145,7 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=40, help="updates per kind per round")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--retrieval", action="store_true", help="also run the retrieval table")
-    p.add_argument("--kinds", default="td3_d2,td3_d1,ira")
+    p.add_argument("--kinds", default="td3_d2,td3_d1,ira,td3_d2_native,td3_d1_native")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -169,9 +175,10 @@ def main() -> None:
     by = {(r["task"], r["kind"]): r for r in rows}
     print(f"fp32 matmul throughput (256x256 @ 256x256, torch threads "
           f"{torch.get_num_threads()}): {tput:.1f} GFLOP/s (median of {a.rounds} rounds)")
-    print(f"{'task':9} {'update':7} {'ms':>7} {'p90':>7} {'GFLOP':>6} {'floor':>6} {'x floor':>7}")
+    print(f"{'task':9} {'update':13} {'ms':>7} {'p90':>7} {'GFLOP':>6} {'floor':>6} "
+          f"{'x floor':>7}")
     for r in rows:
-        print(f"{r['task']:9} {r['kind']:7} {r['ms']:7.2f} {r['ms_p90']:7.2f} {r['gflop']:6.3f} "
+        print(f"{r['task']:9} {r['kind']:13} {r['ms']:7.2f} {r['ms_p90']:7.2f} {r['gflop']:6.3f} "
               f"{r['floor_ms']:6.2f} {r['x_floor']:7.2f}")
     for task in SIZES:
         if (task, "ira") in by and (task, "td3_d1") in by:

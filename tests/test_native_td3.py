@@ -1,0 +1,134 @@
+"""agent.backend = "native" (ira/_td3.c) against the PyTorch update it replaces."""
+
+import pytest
+import torch
+
+from configs import base
+from ira import configlib
+from ira.agent import Agent
+from ira.buffers import Batch
+
+OBS, ACT = 5, 3
+
+
+def config(algorithm="td3", backend="native", hidden=(32, 32), batch=64, **agent):
+    c = base.get_config("cheetah", "run", algorithm)
+    c.agent.hidden = hidden
+    c.agent.batch_size = batch
+    c.agent.backend = backend
+    for key, value in agent.items():
+        c.agent[key] = value
+    c.num_steps = 1000
+    c.start_steps = 10
+    return configlib.resolve(c)
+
+
+def batches(count, size, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [Batch(obs=torch.randn(size, OBS, generator=g),
+                  action=torch.rand(size, ACT, generator=g) * 2 - 1,
+                  reward=torch.randn(size, generator=g),
+                  discount=(torch.rand(size, generator=g) > 0.2).float(),
+                  next_obs=torch.randn(size, OBS, generator=g)) for _ in range(count)]
+
+
+def pair(**kw):
+    """A torch-backend and a native-backend agent with the same initial state."""
+    return (Agent(config(backend="torch", **kw), OBS, ACT, seed=3),
+            Agent(config(backend="native", **kw), OBS, ACT, seed=3))
+
+
+def record_gradients(agent):
+    """Makes `agent`'s optimizers keep the gradient of each step: {"critic": [...], ...}."""
+    seen = {"critic": [], "actor": []}
+    for name in seen:
+        opt = getattr(agent, f"{name}_opt")
+        step = opt.step
+
+        def recording(grad, step=step, name=name):
+            seen[name].append(grad.clone())
+            step(grad)
+
+        opt.step = recording
+    return seen
+
+
+@pytest.mark.parametrize("algorithm,hidden,delay", [
+    ("td3", (32, 32), 1), ("td3", (16, 24, 8), 1), ("ddpg", (32, 32), None), ("td3", (8,), 1)])
+def test_each_gradient_matches_autograd(algorithm, hidden, delay):
+    extra = {} if delay is None else {"policy_delay": delay}
+    ref, nat = pair(algorithm=algorithm, hidden=hidden, **extra)
+    grads = record_gradients(ref)
+    for b in batches(3, 64):
+        ref.update(b)
+        nat.update(b)
+        # the actor gradient is taken after the critic step, at slightly different critics
+        # (float rounding), hence the looser tolerance for it
+        for name, rtol in (("critic", 1e-5), ("actor", 1e-4)):
+            want, got = grads[name][-1], getattr(nat._native, f"{name}_grad")
+            scale = want.abs().max()
+            assert scale > 0
+            assert torch.allclose(got, want, rtol=rtol, atol=rtol * scale), name
+    assert (nat.critic_opt.steps, nat.actor_opt.steps) == (ref.critic_opt.steps,
+                                                          ref.actor_opt.steps) == (3, 3)
+
+
+def test_many_updates_track_the_torch_backend_with_policy_delay():
+    ref, nat = pair(algorithm="td3")  # d = 2: the actor and targets move every 2nd update
+    for i, b in enumerate(batches(40, 64, seed=1)):
+        want = ref.update(b, want_metrics=True)
+        got = nat.update(b, want_metrics=True)
+        assert set(got) == set(want)
+        assert ("train/actor_loss" in got) == (i % 2 == 1)
+        for key in want:
+            assert got[key].item() == pytest.approx(want[key].item(), rel=1e-3, abs=1e-5), key
+    moved = (ref.actor_flat - Agent(config(backend="torch"), OBS, ACT, seed=3).actor_flat)
+    for name in ("actor_flat", "critic_flat", "actor_target_flat", "critic_target_flat"):
+        diff = (getattr(ref, name) - getattr(nat, name)).abs().max()
+        assert diff < 1e-2 * moved.abs().max(), name  # 40 Adam steps moved them ~1e-2
+    assert nat.actor_opt.steps == ref.actor_opt.steps == 20
+    assert nat.num_updates == 40
+
+
+def test_the_target_noise_comes_from_the_agent_generator():
+    ref, nat = pair(algorithm="td3", policy_delay=1)
+    b = batches(1, 64)[0]
+    ref.update(b)
+    nat.update(b)
+    assert torch.equal(ref.generator.get_state(), nat.generator.get_state())
+
+
+def test_a_checkpoint_moves_between_backends():
+    ref, nat = pair(algorithm="td3", policy_delay=1)
+    data = batches(4, 64, seed=2)
+    for b in data[:2]:
+        nat.update(b)
+    ref.load_state_dict(nat.state_dict())
+    for b in data[2:]:
+        ref.update(b)
+        nat.update(b)
+    diff = (ref.actor_flat - nat.actor_flat).abs().max()
+    assert diff < 1e-5
+
+
+def test_a_wrong_batch_size_is_refused():
+    nat = Agent(config(), OBS, ACT, seed=0)
+    with pytest.raises(ValueError, match="batches of 64"):
+        nat.update(batches(1, 32)[0])
+
+
+@pytest.mark.parametrize("algorithm", ["ira", "nntd3", "peer", "ira_ddpg"])
+def test_native_is_refused_where_it_does_not_apply(algorithm):
+    with pytest.raises(configlib.ConfigError, match="agent.backend=torch"):
+        config(algorithm=algorithm)
+
+
+def test_a_config_from_before_the_backend_field_resumes_as_torch():
+    old = config(backend="torch").to_dict()
+    del old["agent"]["backend"]
+    filled = configlib.with_added_keys(old)
+    assert filled["agent"]["backend"] == "torch"
+    assert "backend" not in old["agent"]  # the saved dict itself is left alone
+    assert configlib.differing_keys(filled, config(backend="torch").to_dict()) == []
+    assert configlib.differing_keys(filled, config(backend="native").to_dict()) == [
+        "agent.backend"]
