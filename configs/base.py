@@ -49,8 +49,8 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.agent.target_noise_clip = 0.5
     c.agent.exploration_noise = 0.1  # std of the Gaussian added to pi(s) while acting
     c.agent.replay_size = 1_000_000
-    # torch: the update in PyTorch (agent.py, the reference); native: plain TD3/DDPG on the
-    # CPU as one call into ira/_td3.c (same arithmetic, ~1.5x faster; ira/native_td3.py).
+    # torch: the update in PyTorch (agent.py, the reference); native: the same update on the
+    # CPU in ira/_update.c (ira/native_update.py; 1.4-1.8x faster; not for PEER or InfoNCE).
     c.agent.backend = "torch"
 
     # IRA (also used by nntd3 for its anchor). Ignored by td3, ddpg and peer.

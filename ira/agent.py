@@ -83,9 +83,9 @@ class Agent:
         self.backend = agent.backend
         self._native = None
         if self.backend == "native":
-            from ira.native_td3 import NativeTD3
+            from ira.native_update import NativeUpdate
 
-            self._native = NativeTD3(self)
+            self._native = NativeUpdate(self)
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -228,19 +228,48 @@ class Agent:
 
     def _update_native(self, batch: Batch, update_actor: bool,
                        want_metrics: bool) -> dict[str, torch.Tensor] | None:
-        """The same update as above for plain TD3/DDPG, in ira/_td3.c (agent.backend)."""
+        """The same update as above through ira/_update.c (agent.backend = "native")."""
+        from ira import native_update as nu
+
+        guided = (self.uses_retrieval and self.num_updates >= self.warmup_updates
+                  and self.action_buffer.size > self.k)
+        if self.uses_retrieval and self.buffer_fill == "minibatch":
+            self.action_buffer.add(batch.action)
+        neighbours = res = None
+        if guided:
+            pi = self._native.policy(batch.obs)
+            res = self.index.search(pi, self.k)
+            neighbours = self.index.gather(res.slots)
         noise = torch.randn(batch.action.shape, generator=self.generator, device=self.device)
-        values = self._native.update(batch, noise, update_actor)
+        mu = self.mu() if guided else 0.0
+        values = self._native.update(batch, noise, update_actor, neighbours, mu)
         self.num_updates += 1
         if not want_metrics:
             return None
         v = values.clone()
-        m = {"train/critic_loss": v[0], "train/td_loss": v[0], "train/q1": v[1],
-             "train/target_q": v[3]}
+        rep = self.representation if guided else "none"
+        m = {"train/critic_loss": v[nu.M_CRITIC], "train/td_loss": v[nu.M_TD],
+             "train/q1": v[nu.M_Q1], "train/target_q": v[nu.M_Y]}
         if self.critic.num_members > 1:
-            m["train/q2"] = v[2]
+            m["train/q2"] = v[nu.M_Q2]
+        if rep == "rde":
+            m["train/rde_loss"] = v[nu.M_RDE]
         if update_actor:
-            m["train/actor_loss"] = v[4]
+            m["train/actor_loss"] = v[nu.M_ACTOR]
+            if guided:
+                m["train/gag_loss"] = v[nu.M_GAG]
+        if self.uses_retrieval:
+            m["train/mu"] = torch.tensor(mu)
+        if guided:
+            native = self._native
+            m["ira/distance_mean"] = res.distances.mean()
+            m["ira/distance_kth"] = res.distances[:, -1].mean()
+            m["ira/pi_minus_opt"] = (native.pi - native.a_opt).abs().mean()
+            if self.k > 1:
+                tq, opt = native.target_q, native.opt
+                m["ira/neighbour_q_mean"] = tq.mean()
+                m["ira/neighbour_q_spread"] = (tq.max(1).values - tq.min(1).values).mean()
+                m["ira/opt_is_nearest"] = (opt == 0).float().mean()
         return m
 
     # ------------------------------------------------------------------ state

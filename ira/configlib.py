@@ -159,9 +159,11 @@ def validate(config: config_dict.ConfigDict) -> None:
         if k + 1 > n:
             raise ConfigError(f"ira.k={k} needs an action buffer of at least k+1 actions, but "
                               f"ira.buffer_size={n}: raise --config.ira.buffer_size")
-    if config.agent.backend == "native" and (spec.retrieval or spec.peer):
-        raise ConfigError(f"agent.backend=native runs plain TD3/DDPG only, not "
-                          f"{config.algorithm}: set --config.agent.backend=torch")
+    if config.agent.backend == "native":
+        if spec.peer or (spec.anchor == "best_of_k" and config.ira.representation == "infonce"):
+            what = "peer" if spec.peer else "ira.representation=infonce"
+            raise ConfigError(f"agent.backend=native does not implement {what}: set "
+                              "--config.agent.backend=torch")
     if config.start_steps >= config.num_steps:
         raise ConfigError(f"start_steps ({config.start_steps}) must be below num_steps "
                           f"({config.num_steps}), or nothing is learnt: lower --config.start_steps")

@@ -112,6 +112,7 @@ def main(argv: list[str]) -> None:
     from ira import configlib, runinfo
     from ira.buffers import BufferTooLargeError
     from ira.loop import NonFiniteError, Trainer, write_json
+    from ira.native import NativeBuildError
     from ira.rendering import RenderingUnavailableError
 
     loaded = _CONFIG.value
@@ -142,6 +143,9 @@ def main(argv: list[str]) -> None:
         _fail("--device=cuda but CUDA is not available: pass --device=cpu or auto")
     device = torch.device("cuda" if _DEVICE.value == "cuda" or (
         _DEVICE.value == "auto" and torch.cuda.is_available()) else "cpu")
+    if config.agent.backend == "native" and device.type != "cpu":
+        _fail(f"agent.backend=native runs on the CPU, not {device}: pass --device=cpu or "
+              "--config.agent.backend=torch")
     if _THREADS.value > 0:
         torch.set_num_threads(_THREADS.value)
 
@@ -193,7 +197,7 @@ def main(argv: list[str]) -> None:
                     f"{config.score_last_evals} evaluations) {summary['score']}")
         logger.close()
     except (UsageError, configlib.ConfigError, ckpt.CheckpointError,
-            RenderingUnavailableError, BufferTooLargeError) as e:
+            RenderingUnavailableError, BufferTooLargeError, NativeBuildError) as e:
         _fail(str(e))
     except NonFiniteError as e:
         _fail(str(e), status=3)

@@ -1,4 +1,4 @@
-"""Builds and loads the package's C kernels (ira/_knn.c, ira/_td3.c).
+"""Builds and loads the package's C kernels (ira/_knn.c, ira/_update.c).
 
 Each source is compiled on first use with the system gcc (-O3, with -march=native when the
 compiler takes it) into a cache directory ($XDG_CACHE_HOME/ira, else ~/.cache/ira, else a

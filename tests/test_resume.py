@@ -76,3 +76,21 @@ def test_same_seed_same_returns_other_seed_differs(tmp_path):
     first, again, other = (evals(tmp_path / str(i)) for i in range(3))
     assert first == again
     assert first != other
+
+
+def test_native_ira_is_deterministic_across_a_resume(tmp_path):
+    args = ["--config=configs/cartpole_balance.py:ira", "--seed=2",
+            "--config.agent.backend=native", "--config.logging.rerun.enabled=False",
+            *flag_overrides(num_steps=300)]
+    ref, killed = str(tmp_path / "ref"), str(tmp_path / "killed")
+    done = run_binary([*args, f"--workdir={ref}"])
+    assert done.returncode == 0, done.stderr[-2000:]
+    p = run_binary([*args, f"--workdir={killed}"], env={"IRA_FAULT": "update:150"})
+    assert p.returncode == -signal.SIGKILL  # after the checkpoint at step 200
+    p = run_binary([*args, f"--workdir={killed}"])
+    assert p.returncode == 0 and "resuming" in p.stderr, p.stderr[-2000:]
+    a, b = final_agent(ref), final_agent(killed)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        assert torch.equal(a[name], b[name]), name
+    assert evals(ref) == evals(killed)
+    assert any("ira/neighbour_q_spread" in r for r in metric_rows(ref))

@@ -3,8 +3,8 @@ r"""Update-step timings against their arithmetic floors (and the retrieval table
   python tools/bench.py --out bench/update.json            # updates only (~3 min)
   python tools/bench.py --out bench/update.json --retrieval  # plus tools/bench_retrieval.py
 
-For each update kind (TD3 with d=2, TD3 with d=1, IRA; a "_native" suffix runs TD3 with
-`agent.backend = "native"`, ira/_td3.c) at the observation/action sizes of
+For each update kind (TD3 with d=2, TD3 with d=1, IRA; a "_native" suffix runs it with
+`agent.backend = "native"`, ira/_update.c) at the observation/action sizes of
 cheetah (17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))` on random
 data (IRA also adds one action to its explored-action buffer per update, as in training, so
 the retrieval index upkeep is included), counts the update's matmul FLOPs from the layer
@@ -145,7 +145,7 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=40, help="updates per kind per round")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--retrieval", action="store_true", help="also run the retrieval table")
-    p.add_argument("--kinds", default="td3_d2,td3_d1,ira,td3_d2_native,td3_d1_native")
+    p.add_argument("--kinds", default="td3_d2,td3_d1,ira,td3_d2_native,td3_d1_native,ira_native")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)

@@ -1,4 +1,4 @@
-"""agent.backend = "native" (ira/_td3.c) against the PyTorch update it replaces."""
+"""agent.backend = "native" (ira/_update.c) against the PyTorch update it replaces."""
 
 import pytest
 import torch
@@ -6,21 +6,34 @@ import torch
 from configs import base
 from ira import configlib
 from ira.agent import Agent
-from ira.buffers import Batch
+from ira.buffers import ActionBuffer, Batch
+from ira.retrieval import KNNIndex
 
 OBS, ACT = 5, 3
 
 
-def config(algorithm="td3", backend="native", hidden=(32, 32), batch=64, **agent):
+def config(algorithm="td3", backend="native", hidden=(32, 32), batch=64, ira=None, **agent):
     c = base.get_config("cheetah", "run", algorithm)
     c.agent.hidden = hidden
     c.agent.batch_size = batch
     c.agent.backend = backend
     for key, value in agent.items():
         c.agent[key] = value
+    for key, value in (ira or {}).items():
+        c.ira[key] = value
     c.num_steps = 1000
     c.start_steps = 10
+    c.ira.buffer_size = 500
     return configlib.resolve(c)
+
+
+def make_agent(cfg, seed=3):
+    """An agent for `cfg`; retrieval algorithms get a filled action buffer of their own."""
+    if not configlib.spec_of(cfg).retrieval:
+        return Agent(cfg, OBS, ACT, seed=seed)
+    buf = ActionBuffer(cfg.ira.buffer_size, ACT)
+    buf.add(torch.rand(300, ACT, generator=torch.Generator().manual_seed(5)) * 2 - 1)
+    return Agent(cfg, OBS, ACT, seed=seed, action_buffer=buf, index=KNNIndex(buf))
 
 
 def batches(count, size, seed=0):
@@ -34,8 +47,7 @@ def batches(count, size, seed=0):
 
 def pair(**kw):
     """A torch-backend and a native-backend agent with the same initial state."""
-    return (Agent(config(backend="torch", **kw), OBS, ACT, seed=3),
-            Agent(config(backend="native", **kw), OBS, ACT, seed=3))
+    return make_agent(config(backend="torch", **kw)), make_agent(config(backend="native", **kw))
 
 
 def record_gradients(agent):
@@ -53,11 +65,19 @@ def record_gradients(agent):
     return seen
 
 
-@pytest.mark.parametrize("algorithm,hidden,delay", [
-    ("td3", (32, 32), 1), ("td3", (16, 24, 8), 1), ("ddpg", (32, 32), None), ("td3", (8,), 1)])
-def test_each_gradient_matches_autograd(algorithm, hidden, delay):
+@pytest.mark.parametrize("algorithm,hidden,delay,ira", [
+    ("td3", (32, 32), 1, None), ("td3", (16, 24, 8), 1, None), ("ddpg", (32, 32), None, None),
+    ("td3", (8,), 1, None),
+    ("ira", (32, 32), None, None),  # RDE at (s, pi(s)), GAG summed over dimensions
+    ("ira", (16, 24, 8), None, {"k": 4}), ("ira", (8,), None, {"k": 2}),
+    ("ira", (32, 32), None, {"rde_action": "replay", "gag_reduction": "mean", "k": 3}),
+    ("ira", (32, 32), None, {"representation": "none"}),  # IRA w/o RDE
+    ("ira_ddpg", (32, 32), None, None),
+    ("nntd3", (32, 32), 1, None),  # anchor = the nearest action, no ranking
+])
+def test_each_gradient_matches_autograd(algorithm, hidden, delay, ira):
     extra = {} if delay is None else {"policy_delay": delay}
-    ref, nat = pair(algorithm=algorithm, hidden=hidden, **extra)
+    ref, nat = pair(algorithm=algorithm, hidden=hidden, ira=ira, **extra)
     grads = record_gradients(ref)
     for b in batches(3, 64):
         ref.update(b)
@@ -117,10 +137,35 @@ def test_a_wrong_batch_size_is_refused():
         nat.update(batches(1, 32)[0])
 
 
-@pytest.mark.parametrize("algorithm", ["ira", "nntd3", "peer", "ira_ddpg"])
-def test_native_is_refused_where_it_does_not_apply(algorithm):
+@pytest.mark.parametrize("algorithm,ira", [("peer", None), ("ira", {"representation": "infonce"})])
+def test_native_is_refused_where_it_does_not_apply(algorithm, ira):
     with pytest.raises(configlib.ConfigError, match="agent.backend=torch"):
-        config(algorithm=algorithm)
+        config(algorithm=algorithm, ira=ira)
+
+
+@pytest.mark.parametrize("ira", [{}, {"warmup_updates": 5, "mu_schedule": "linear",
+                                      "buffer_fill": "minibatch"}])
+def test_ira_updates_track_the_torch_backend(ira):
+    ref, nat = pair(algorithm="ira", ira=ira)
+    for i, b in enumerate(batches(12, 64, seed=4)):
+        want = ref.update(b, want_metrics=True)
+        got = nat.update(b, want_metrics=True)
+        assert set(got) == set(want), i
+        for key in want:
+            assert got[key].item() == pytest.approx(want[key].item(), rel=1e-3, abs=1e-5), key
+    if ira:  # the minibatch actions went into both buffers alike
+        assert torch.equal(ref.action_buffer.actions, nat.action_buffer.actions)
+    assert "ira/neighbour_q_spread" in got and "train/rde_loss" in got
+
+
+def test_the_ranking_breaks_ties_towards_the_nearer_neighbour():
+    cfg = config(algorithm="ira", ira={"k": 4})
+    nat = make_agent(cfg)
+    nat.critic_target_flat.zero_()  # every neighbour's target Q is 0: all tied
+    b = batches(1, 64)[0]
+    nat.update(b)
+    assert torch.equal(nat._native.opt, torch.zeros(64, dtype=torch.int64))
+    assert torch.equal(nat._native.sub, torch.ones(64, dtype=torch.int64))
 
 
 def test_a_config_from_before_the_backend_field_resumes_as_torch():

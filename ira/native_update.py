@@ -1,0 +1,236 @@
+"""`agent.backend = "native"`: the learner's update as native calls into ira/_update.c.
+
+`Agent.update` with the torch backend is the reference; this is the same update (target
+policy smoothing, clipped double-Q target, squared TD error, Q1's policy gradient, Adam,
+Polyak; for IRA and NNTD3 also the neighbour ranking, RDE and GAG) with hand-written
+backward passes and the elementwise work fused into a few loops around the BLAS `sgemm_`
+that PyTorch calls, so that an update costs little more than its matrix products
+(bench/README.md). The retrieval itself stays in Python (`KNNIndex`, whose search is native
+already); a guided update is `policy()` -> search -> `update()`.
+
+It works in place on the Agent's own tensors (flat parameters, Adam moments, step
+counts), so checkpoints, evaluation and metrics do not know which backend ran them; the
+target-policy noise is still drawn by the Agent's generator. Results agree with the torch
+backend to float rounding, not bit for bit (tests/test_native_update.py).
+
+Only for what the kernel implements: the CPU; TD3, DDPG, IRA (RDE or no representation
+term), IRA on DDPG and NNTD3; MLPs with 1 to 7 hidden layers. InfoNCE (IRA(CL)) and PEER
+are refused at start-up (`unsupported`), never run on the other backend silently.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import torch
+
+from ira import native
+
+_SOURCE = Path(__file__).with_name("_update.c")
+_ABI = 1  # must match UPD_ABI in _update.c
+_MAXL = 8
+M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG = range(8)  # metrics vector slots
+
+_P = ctypes.POINTER(ctypes.c_float)
+_ARR = _P * _MAXL
+_I32, _F32 = ctypes.c_int32, ctypes.c_float
+
+
+class _Net(ctypes.Structure):
+    """Mirror of `upd_net` in _update.c."""
+
+    _fields_ = [
+        ("batch", _I32), ("members", _I32), ("layers", _I32), ("max_k", _I32),
+        ("asz", _I32 * (_MAXL + 1)), ("csz", _I32 * (_MAXL + 1)),
+        ("aw", _ARR), ("ab", _ARR), ("atw", _ARR), ("atb", _ARR), ("agw", _ARR), ("agb", _ARR),
+        ("cw", _ARR), ("cb", _ARR), ("ctw", _ARR), ("ctb", _ARR), ("cgw", _ARR), ("cgb", _ARR),
+        ("a_flat", _P), ("at_flat", _P), ("ag_flat", _P), ("a_m", _P), ("a_v", _P),
+        ("c_flat", _P), ("ct_flat", _P), ("cg_flat", _P), ("c_m", _P), ("c_v", _P),
+        ("a_n", ctypes.c_int64), ("c_n", ctypes.c_int64),
+        ("scratch", _P), ("sgemm", ctypes.c_void_p),
+    ]
+
+
+class _Call(ctypes.Structure):
+    """Mirror of `upd_call` in _update.c."""
+
+    _fields_ = [
+        ("obs", _P), ("action", _P), ("reward", _P), ("discount", _P), ("next_obs", _P),
+        ("noise", _P),
+        ("gamma", _F32), ("tau", _F32), ("noise_std", _F32), ("noise_clip", _F32),
+        ("update_actor", _I32),
+        ("beta1", _F32), ("beta2", _F32), ("eps", _F32),
+        ("c_step", _F32), ("c_bias2_sqrt", _F32), ("a_step", _F32), ("a_bias2_sqrt", _F32),
+        ("guided", _I32), ("k", _I32), ("rank", _I32), ("rde", _I32),
+        ("alpha", _F32), ("mu", _F32), ("gag_mean", _I32),
+        ("neighbours", _P), ("target_q", _P), ("opt", ctypes.c_void_p),
+        ("sub", ctypes.c_void_p), ("a_opt", _P), ("metrics", _P),
+    ]
+
+
+def _ptr(t: torch.Tensor):
+    return ctypes.cast(t.data_ptr(), _P)
+
+
+def _sgemm_address() -> int:
+    """The address of the BLAS sgemm_ inside PyTorch's CPU library (MKL in x86 wheels)."""
+    lib_dir = Path(torch.__file__).parent / "lib"
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        if (lib_dir / name).exists():
+            try:
+                return ctypes.cast(ctypes.CDLL(str(lib_dir / name)).sgemm_, ctypes.c_void_p).value
+            except (OSError, AttributeError):
+                break
+    raise native.NativeBuildError(
+        f"this PyTorch build ({torch.__version__}) exports no BLAS sgemm_ from {lib_dir}: "
+        "set --config.agent.backend=torch")
+
+
+def _load() -> ctypes.CDLL:
+    lib = native.load(_SOURCE, "upd", _ABI, "native update")
+    lib.upd_scratch_floats.argtypes = [ctypes.POINTER(_Net)]
+    lib.upd_scratch_floats.restype = ctypes.c_int64
+    lib.upd_policy.argtypes = [ctypes.POINTER(_Net), _P, _P]
+    lib.upd_policy.restype = ctypes.c_int
+    lib.upd_update.argtypes = [ctypes.POINTER(_Net), ctypes.POINTER(_Call)]
+    lib.upd_update.restype = ctypes.c_int
+    if lib.upd_max_layers() != _MAXL:
+        raise native.NativeBuildError("ira/_update.c and ira/native_update.py disagree on MAXL")
+    return lib
+
+
+def unsupported(agent) -> str | None:
+    """Why this agent's update cannot run natively, or None if it can."""
+    if agent.device.type != "cpu":
+        return f"it runs on the CPU, not {agent.device}"
+    if agent.peer_beta > 0:
+        return "it does not implement PEER"
+    if agent.representation == "infonce":
+        return "it does not implement IRA(CL)'s InfoNCE term"
+    if not 2 <= len(agent.actor.layers) <= _MAXL:
+        return f"it needs 1 to {_MAXL - 1} hidden layers"
+    return None
+
+
+class NativeUpdate:
+    """Runs `agent`'s updates through the kernel; holds the gradient and work buffers."""
+
+    def __init__(self, agent):
+        why = unsupported(agent)
+        if why is not None:
+            raise ValueError(f"agent.backend='native' cannot run this agent: {why}; set "
+                             "--config.agent.backend=torch")
+        self.agent = agent
+        self.lib = _load()
+        a, c = agent.actor, agent.critic
+        b, act_dim = agent.batch_size, agent.act_dim
+        k = agent.k if agent.uses_retrieval else 0
+        self.actor_grad = torch.zeros_like(agent.actor_flat)
+        self.critic_grad = torch.zeros_like(agent.critic_flat)
+        self.metrics = torch.zeros(8)
+        self.pi = torch.zeros(b, act_dim)
+        self.target_q = torch.zeros(b, max(k, 1))
+        self.opt = torch.zeros(b, dtype=torch.int64)
+        self.sub = torch.zeros(b, dtype=torch.int64)
+        self.a_opt = torch.zeros(b, act_dim)
+        net = _Net()
+        layers = len(a.layers)
+        net.batch, net.members, net.layers = b, c.num_members, layers
+        net.max_k = k if agent.anchor == "best_of_k" else 0
+        net.asz[:layers + 1] = [a.layers[0].in_features] + [m.out_features for m in a.layers]
+        net.csz[:layers + 1] = [c.weights[0].shape[1]] + [w.shape[2] for w in c.weights]
+
+        def bind(flat: torch.Tensor, like: torch.Tensor, params, field: str) -> None:
+            """net.<field>[i] = the slice of `flat` at params[i]'s offset inside `like`."""
+            for i, p in enumerate(params):
+                offset = (p.data_ptr() - like.data_ptr()) // 4
+                getattr(net, field)[i] = _ptr(flat[offset:offset + p.numel()])
+
+        aw, ab = [m.weight for m in a.layers], [m.bias for m in a.layers]
+        cw, cb = list(c.weights), list(c.biases)
+        for flat, prefix in ((agent.actor_flat, "a"), (agent.actor_target_flat, "at"),
+                             (self.actor_grad, "ag")):
+            bind(flat, agent.actor_flat, aw, prefix + "w")
+            bind(flat, agent.actor_flat, ab, prefix + "b")
+        for flat, prefix in ((agent.critic_flat, "c"), (agent.critic_target_flat, "ct"),
+                             (self.critic_grad, "cg")):
+            bind(flat, agent.critic_flat, cw, prefix + "w")
+            bind(flat, agent.critic_flat, cb, prefix + "b")
+        ao, co = agent.actor_opt, agent.critic_opt
+        net.a_flat, net.at_flat, net.ag_flat = map(
+            _ptr, (agent.actor_flat, agent.actor_target_flat, self.actor_grad))
+        net.a_m, net.a_v = _ptr(ao.exp_avg), _ptr(ao.exp_avg_sq)
+        net.c_flat, net.ct_flat, net.cg_flat = map(
+            _ptr, (agent.critic_flat, agent.critic_target_flat, self.critic_grad))
+        net.c_m, net.c_v = _ptr(co.exp_avg), _ptr(co.exp_avg_sq)
+        net.a_n, net.c_n = agent.actor_flat.numel(), agent.critic_flat.numel()
+        net.sgemm = _sgemm_address()
+        self.scratch = torch.zeros(int(self.lib.upd_scratch_floats(ctypes.byref(net))) + 16)
+        start = (-self.scratch.data_ptr() // 4) % 16  # 64-byte aligned
+        net.scratch = _ptr(self.scratch[start:])
+        self.net = net
+
+        call = _Call()
+        call.gamma, call.tau = agent.gamma, agent.tau
+        call.noise_std, call.noise_clip = agent.target_noise, agent.target_noise_clip
+        call.beta1, call.beta2, call.eps = ao.beta1, ao.beta2, ao.eps
+        call.k, call.rank = max(k, 1), int(net.max_k > 0)
+        call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(agent.representation, 0)
+        call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
+        call.target_q, call.a_opt = _ptr(self.target_q), _ptr(self.a_opt)
+        call.opt, call.sub = self.opt.data_ptr(), self.sub.data_ptr()
+        call.metrics = _ptr(self.metrics)
+        self.call = call
+        self._obs: torch.Tensor | None = None
+
+    def _check(self, t: torch.Tensor) -> torch.Tensor:
+        if t.dtype != torch.float32 or not t.is_contiguous():
+            t = t.float().contiguous()
+        return t
+
+    def policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """pi(obs) [B, A] for a guided update's retrieval (a buffer the next call reuses)."""
+        obs = self._check(obs)
+        if obs.shape[0] != self.net.batch:
+            raise ValueError(f"the native update was built for batches of {self.net.batch}, "
+                             f"got {obs.shape[0]}")
+        self._obs = obs  # the update must see the same states
+        if self.lib.upd_policy(ctypes.byref(self.net), _ptr(obs), _ptr(self.pi)) != 0:
+            raise native.NativeBuildError("the native update has no sgemm_")
+        return self.pi
+
+    def update(self, batch, noise: torch.Tensor, update_actor: bool,
+               neighbours: torch.Tensor | None = None, mu: float = 0.0) -> torch.Tensor:
+        """One update on `batch` (see Agent.update); noise [B, A] standard normal draws;
+        `neighbours` [B, K, A] of `policy(batch.obs)` for a guided update.
+
+        Returns the metrics vector [8] (slots M_*), overwritten by the next call; after a
+        guided update `target_q`, `opt`, `sub` and `a_opt` hold its ranking.
+        """
+        agent = self.agent
+        tensors = [self._check(t) for t in (batch.obs, batch.action, batch.reward,
+                                             batch.discount, batch.next_obs, noise)]
+        if tensors[0].shape[0] != self.net.batch:
+            raise ValueError(f"the native update was built for batches of {self.net.batch}, "
+                             f"got {tensors[0].shape[0]}")
+        c = self.call
+        c.guided = int(neighbours is not None)
+        if neighbours is not None:
+            if self._obs is None or self._obs.data_ptr() != tensors[0].data_ptr():
+                raise ValueError("a guided native update needs policy(batch.obs) first")
+            neighbours = self._check(neighbours)
+            tensors.append(neighbours)
+            c.neighbours, c.mu = _ptr(neighbours), mu
+        c.obs, c.action, c.reward, c.discount, c.next_obs, c.noise = map(_ptr, tensors[:6])
+        co, ao = agent.critic_opt, agent.actor_opt
+        co.steps += 1
+        c.c_step, c.c_bias2_sqrt = co.step_scalars()
+        c.update_actor = int(update_actor)
+        if update_actor:
+            ao.steps += 1
+            c.a_step, c.a_bias2_sqrt = ao.step_scalars()
+        status = self.lib.upd_update(ctypes.byref(self.net), ctypes.byref(c))
+        if status != 0:
+            raise native.NativeBuildError(f"the native update failed (status {status})")
+        return self.metrics
