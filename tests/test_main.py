@@ -87,7 +87,7 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     (["--config=configs/cheetah.py", "--config.ira.k=three"], "ira.k"),
     (["--config=configs/cheetah.py", "--config.ira.k=1"], "ira.k must be >= 2"),
     (["--config=configs/cheetah.py", "--workdir=/etc/hostname/run"], "pass a writable --workdir"),
-    (["--config=configs/cheetah.py", "--config.agent.backend=native"], "agent.backend=torch"),
+    (["--config=configs/cheetah.py:peer", "--config.agent.backend=native"], "agent.backend=torch"),
     (["--config=configs/nope.py"], "nope.py"),
     pytest.param(["--config=configs/cheetah.py", "--device=cuda"], "pass --device=cpu",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="has CUDA")),
