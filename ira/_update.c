@@ -104,6 +104,15 @@ static float *layer_out(const int32_t *sz, int64_t rows, float *acts, int l) {
     return acts;
 }
 
+/* States per chunk of the ranking pass: about RANK_ROWS rows (state, neighbour) at a time,
+ * so that a chunk's activations stay in the core's L2 cache instead of streaming B * K rows
+ * (10 MB at B = 256, K = 10) through memory, which two runs on one machine would share. */
+#define RANK_ROWS 256
+static int rank_states(const upd_net *n, int K) {
+    const int s = RANK_ROWS / K;
+    return s < 1 ? 1 : (s > n->batch ? n->batch : s);
+}
+
 typedef struct {
     float *x_next, *x, *cact, *tact, *aact, *g0, *g1, *y, *dq, *dpi, *xr, *ract, *phi_sub, *dphi;
 } work;
@@ -112,7 +121,10 @@ typedef struct {
  * rows ((s, a) and (s, pi(s)) at once for RDE); the ranking pass over B * max_k rows. */
 static int64_t carve(const upd_net *n, float *base, work *wk) {
     const int64_t B = n->batch, E = n->members, L = n->layers, I = n->csz[0];
-    const int64_t R = B * n->max_k, H = n->csz[L - 1], A = n->asz[L];
+    /* a ranking chunk has at most max(RANK_ROWS, K) rows, and at most B * K */
+    int64_t R = n->max_k > RANK_ROWS ? n->max_k : RANK_ROWS;
+    R = R < B * n->max_k ? R : B * n->max_k;
+    const int64_t H = n->csz[L - 1], A = n->asz[L];
     const int64_t ac = sum_widths(n->csz, L), aa = sum_widths(n->asz, L), w = max_width(n);
     const int64_t sizes[14] = {
         B * I, 2 * B * I,           /* target critics' input; online critics' input */
@@ -120,7 +132,7 @@ static int64_t carve(const upd_net *n, float *base, work *wk) {
         B * aa, B * aa,             /* target actor's, online actor's activations */
         2 * B * w, 2 * B * w,       /* two gradient blocks */
         B, 2 * B, B * A,            /* y, d loss / d q, d loss / d pi */
-        B * n->csz[1], E * R * ac,  /* ranking pass: state part of layer 1, activations */
+        E * B * n->csz[1], E * R * ac,  /* ranking: state part of layer 1, a chunk's activations */
         E * B * H, B * H,           /* target features at a_sub; d RDE / d phi */
     };
     float **slots[14] = {&wk->x_next, &wk->x, &wk->cact, &wk->tact, &wk->aact, &wk->g0,
@@ -297,49 +309,60 @@ int upd_policy(const upd_net *n, const float *obs, float *pi_out) {
 static void rank_neighbours(const upd_net *n, const upd_call *c, const work *wk) {
     const int B = n->batch, E = n->members, L = n->layers, K = c->k;
     const int O = n->asz[0], A = n->asz[L], I = n->csz[0], H = n->csz[L - 1];
-    const int R = B * K;  /* rows of the ranking pass: (state b, neighbour j) at b * K + j */
+    const int H1 = n->csz[1], S = rank_states(n, K);
     const int64_t ac = sum_widths(n->csz, L);
-    const int H1 = n->csz[1];
+    /* first layer split by input: [s, a] W = s W_s + a W_a, the state part (+ bias) once per
+     * state instead of once per neighbour (fewer FLOPs than the floor counts) */
     for (int e = 0; e < E; e++) {
-        /* first layer split by input: [s, a] W = s W_obs + a W_act, the state part once
-         * per state instead of once per neighbour (fewer FLOPs than the floor counts) */
         const float *w0 = n->ctw[0] + (size_t)e * I * H1, *b0 = n->ctb[0] + (size_t)e * H1;
-        float *acts = wk->ract + e * R * ac, *sp = wk->xr;
+        float *sp = wk->xr + (int64_t)e * B * H1;
         mm(0, 0, B, H1, O, c->obs, O, w0, H1, sp, H1);
-        mm(0, 0, R, H1, A, c->neighbours, A, w0 + (size_t)O * H1, H1, acts, H1);
         for (int b = 0; b < B; b++)
             for (int j = 0; j < H1; j++) sp[(int64_t)b * H1 + j] += b0[j];
-        for (int r = 0; r < R; r++) {
-            float *row = acts + (int64_t)r * H1;
-            const float *srow = sp + (int64_t)(r / K) * H1;
-            for (int j = 0; j < H1; j++) {
-                const float v = row[j] + srow[j];
-                row[j] = v > 0.0f ? v : 0.0f;
-            }
-        }
-        const float *q = critic_layers(n, n->ctw, n->ctb, e, 1, acts, R, acts + (int64_t)R * H1);
-        for (int r = 0; r < R; r++)
-            c->target_q[r] = (e == 0 || q[r] < c->target_q[r]) ? q[r] : c->target_q[r];
     }
-    for (int b = 0; b < B; b++) {
-        const float *tq = c->target_q + (int64_t)b * K;
-        int best = 0, second = -1;
-        for (int j = 1; j < K; j++) {
-            if (tq[j] > tq[best]) {
-                second = best;
-                best = j;
-            } else if (second < 0 || tq[j] > tq[second]) {
-                second = j;
+    for (int b0 = 0; b0 < B; b0 += S) {
+        const int ns = b0 + S <= B ? S : B - b0, R = ns * K;  /* rows b * K + j of the chunk */
+        const float *nb = c->neighbours + (int64_t)b0 * K * A;
+        float *tq = c->target_q + (int64_t)b0 * K;
+        for (int e = 0; e < E; e++) {
+            const float *w0 = n->ctw[0] + (size_t)e * I * H1;
+            const float *sp = wk->xr + ((int64_t)e * B + b0) * H1;
+            float *acts = wk->ract + (int64_t)e * R * ac;
+            mm(0, 0, R, H1, A, nb, A, w0 + (size_t)O * H1, H1, acts, H1);
+            for (int r = 0; r < R; r++) {
+                float *row = acts + (int64_t)r * H1;
+                const float *srow = sp + (int64_t)(r / K) * H1;
+                for (int j = 0; j < H1; j++) {
+                    const float v = row[j] + srow[j];
+                    row[j] = v > 0.0f ? v : 0.0f;
+                }
             }
+            const float *q = critic_layers(n, n->ctw, n->ctb, e, 1, acts, R,
+                                           acts + (int64_t)R * H1);
+            for (int r = 0; r < R; r++) tq[r] = (e == 0 || q[r] < tq[r]) ? q[r] : tq[r];
         }
-        c->opt[b] = best;
-        c->sub[b] = second;
-        for (int i = 0; i < A; i++) c->a_opt[(int64_t)b * A + i] = c->neighbours[((int64_t)b * K + best) * A + i];
-        for (int e = 0; e < E && c->rde; e++) {
-            const float *phi = layer_out(n->csz, R, wk->ract + e * R * ac, L - 2);
-            const float *src = phi + ((int64_t)b * K + second) * H;
-            float *dst = wk->phi_sub + ((int64_t)e * B + b) * H;
-            for (int i = 0; i < H; i++) dst[i] = src[i];
+        for (int i = 0; i < ns; i++) {
+            const int b = b0 + i;
+            const float *t = tq + (int64_t)i * K;
+            int best = 0, second = -1;
+            for (int j = 1; j < K; j++) {
+                if (t[j] > t[best]) {
+                    second = best;
+                    best = j;
+                } else if (second < 0 || t[j] > t[second]) {
+                    second = j;
+                }
+            }
+            c->opt[b] = best;
+            c->sub[b] = second;
+            for (int d = 0; d < A; d++)
+                c->a_opt[(int64_t)b * A + d] = nb[((int64_t)i * K + best) * A + d];
+            for (int e = 0; e < E && c->rde; e++) {
+                const float *phi = layer_out(n->csz, R, wk->ract + (int64_t)e * R * ac, L - 2);
+                const float *src = phi + ((int64_t)i * K + second) * H;
+                float *dst = wk->phi_sub + ((int64_t)e * B + b) * H;
+                for (int d = 0; d < H; d++) dst[d] = src[d];
+            }
         }
     }
 }

@@ -1,6 +1,7 @@
 r"""How many training runs 2 cores hold: steps/s of 1 run alone vs N runs at once.
 
   python tools/bench_parallel.py --out bench/parallel.json
+  python tools/bench_parallel.py --out bench/parallel_native.json --backend native
 
 Runs the real binary (TD3 and IRA on cheetah-run, one torch thread each, logging sinks
 off) for a fixed number of learning steps, first alone and then N copies at the same time,
@@ -21,8 +22,10 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def launch(workdir: str, algorithm: str, steps: int, threads: int) -> subprocess.Popen:
+def launch(workdir: str, algorithm: str, steps: int, threads: int,
+           backend: str = "torch") -> subprocess.Popen:
     args = [sys.executable, "-m", "ira.main", f"--config=configs/cheetah.py:{algorithm}",
+            f"--config.agent.backend={backend}",
             f"--workdir={workdir}", f"--threads={threads}", f"--config.num_steps={steps}",
             "--config.start_steps=1000", f"--config.eval_every={steps}",
             "--config.eval_episodes=1", f"--config.checkpoint_every={steps}",
@@ -42,9 +45,10 @@ def learning_rate(workdir: str) -> float:
     return (last["update"] - first["update"]) / (last["wall"] - first["wall"])
 
 
-def trial(n: int, algorithm: str, steps: int, threads: int) -> list[float]:
+def trial(n: int, algorithm: str, steps: int, threads: int, backend: str) -> list[float]:
     with tempfile.TemporaryDirectory() as tmp:
-        procs = [launch(os.path.join(tmp, str(i)), algorithm, steps, threads) for i in range(n)]
+        procs = [launch(os.path.join(tmp, str(i)), algorithm, steps, threads, backend)
+                 for i in range(n)]
         for p in procs:
             _, err = p.communicate()
             if p.returncode != 0:
@@ -57,17 +61,19 @@ def main() -> None:
     p.add_argument("--out", default="bench/parallel.json")
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--algorithms", default="td3,ira")
+    p.add_argument("--backend", default="torch", choices=("torch", "native"),
+                   help="agent.backend of the runs")
     a = p.parse_args()
     rows = []
     for alg in a.algorithms.split(","):
         for n, threads in ((1, 1), (1, 2), (2, 1), (3, 1)):
             t0 = time.time()
-            rates = trial(n, alg, a.steps, threads)
-            row = {"algorithm": alg, "runs": n, "threads_each": threads,
+            rates = trial(n, alg, a.steps, threads, a.backend)
+            row = {"algorithm": alg, "backend": a.backend, "runs": n, "threads_each": threads,
                    "updates_per_s_each": rates, "total_updates_per_s": sum(rates),
                    "seconds": time.time() - t0}
             rows.append(row)
-            print(f"{alg:5} {n} run(s) x {threads} thread(s): "
+            print(f"{alg:5} ({a.backend}) {n} run(s) x {threads} thread(s): "
                   f"{', '.join(f'{r:.0f}' for r in rates)} updates/s each, "
                   f"{sum(rates):.0f} in total", flush=True)
     with open(a.out, "w") as f:
