@@ -10,13 +10,15 @@ import pytest
 from .helpers import ROOT
 
 
-def fake_run(root, task, method, seed, returns, wall_per_eval=10.0):
+def fake_run(root, task, method, seed, returns, wall_per_eval=10.0, backend=None):
     d = root / task / method / f"seed{seed}"
     d.mkdir(parents=True)
     domain, tsk = task.split("-")
-    (d / "config.json").write_text(json.dumps(
-        {"env": {"domain": domain, "task": tsk}, "algorithm": method.split("-")[0],
-         "score_last_evals": 2}))
+    config = {"env": {"domain": domain, "task": tsk}, "algorithm": method.split("-")[0],
+              "score_last_evals": 2}
+    if backend is not None:  # runs from before agent.backend existed have none
+        config["agent"] = {"backend": backend}
+    (d / "config.json").write_text(json.dumps(config))
     (d / "meta.json").write_text(json.dumps({"seed": seed}))
     with open(d / "evals.jsonl", "w") as f:
         for i, r in enumerate(returns):
@@ -34,7 +36,8 @@ def test_report_tables_and_plots(tmp_path):
         fake_run(root, "cheetah-run", "td3", seed, [10, 20, 30 + seed, 40 + seed])
         fake_run(root, "cheetah-run", "ira", seed, [10, 30, 50, 60 + 2 * seed])
         fake_run(root, "walker-walk", "td3", seed, [100, 200, 300, 300])
-        fake_run(root, "walker-walk", "ira", seed, [100, 150, 200, 250])
+        fake_run(root, "walker-walk", "ira", seed, [100, 150, 200, 250], wall_per_eval=5.0,
+                 backend="native")
     fake_run(root, "cheetah-run", "ira", 9, [10, 20])  # in progress: left out below
     out = tmp_path / "report"
     p = subprocess.run([sys.executable, "tools/report.py", str(root), "--out", str(out),
@@ -62,7 +65,9 @@ def test_report_tables_and_plots(tmp_path):
     # SAC[h] on cheetah-run: 310.1 at 100k frames, 594.5 at 500k (results/anchors)
     assert "| cheetah-run | SAC[h] | - | - | - |" in anchors  # all three frames below 100k
     runtime = (out / "runtime.md").read_text()
-    assert "| ira | 0.28 +- 0.00 | 6 |" in runtime  # 40 s per 40k frames -> 1000 s / 1M
+    # 40 s per 40k frames -> 1000 s per 1M frames; never averaged across backends or tasks
+    assert "| cheetah-run | ira | torch | 0.28 +- 0.00 | 3 |" in runtime
+    assert "| walker-walk | ira | native | 0.14 +- 0.00 | 3 |" in runtime
 
 
 def test_report_aggregates_only_tasks_every_method_has(tmp_path):

@@ -21,7 +21,8 @@ groups them by task (domain-task) and method (the run directory's parent name, e
   std over the seeds that reached them;
 - anchors_at_frames.md: the published results at those frames (interpolated between
   published frames where needed, and marked so);
-- runtime.md: wall time per 1M simulator frames per method, from the runs themselves;
+- runtime.md: wall time per 1M simulator frames per task, method and update backend
+  (agent.backend), from the runs themselves;
 - diagnostics.md / diagnostics_<task>.png: for methods with retrieval, the per-update
   metrics over training (neighbours' target-Q spread, how often a_opt is the nearest one,
   distances, GAG/RDE/TD loss terms, mu), from each run's metrics.jsonl;
@@ -67,6 +68,7 @@ class Run:
     mc_return: np.ndarray  # [n_evals] its discounted MC return
     wall: np.ndarray  # [n_evals] seconds since the run started
     last_evals: int
+    backend: str = "torch"  # agent.backend (runs from before the field: torch)
 
     def score(self) -> float:
         return float(np.mean(self.returns[-self.last_evals:]))
@@ -124,7 +126,8 @@ def find_runs(roots: list[str], max_frames: int | None = None,
                 path=dirpath, task=f"{config['env']['domain']}-{config['env']['task']}",
                 method=os.path.basename(os.path.dirname(dirpath)) or config["algorithm"],
                 seed=seed, frames=col("frame"), returns=col("eval/return"), q_mean=q,
-                mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10)))
+                mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10),
+                backend=config.get("agent", {}).get("backend", "torch")))
     if not runs:
         raise SystemExit(f"error: no runs (config.json + evals.jsonl) under {', '.join(roots)}")
     return runs
@@ -450,15 +453,17 @@ def ira_diagnostics(groups, out: str) -> list[list[str]]:
 
 
 def runtime_table(groups) -> tuple[list[str], list[list[str]]]:
+    """Wall hours per 1M simulator frames, per task, method and update backend (never
+    averaged across them: the backends differ in speed, and so do the tasks)."""
     per = collections.defaultdict(list)
     for task in groups:
         for m, rs in groups[task].items():
             for r in rs:
                 if r.frames[-1] > 0 and np.isfinite(r.wall[-1]):
-                    per[m].append(r.wall[-1] / r.frames[-1] * 1e6 / 3600.0)
-    rows = [[m, f"{np.mean(v):.2f} +- {np.std(v):.2f}", str(len(v))] for m, v in sorted(
-        per.items())]
-    return ["method", "hours per 1M simulator frames", "runs"], rows
+                    per[(task, m, r.backend)].append(r.wall[-1] / r.frames[-1] * 1e6 / 3600.0)
+    rows = [[t, m, b, f"{np.mean(v):.2f} +- {np.std(v):.2f}", str(len(v))]
+            for (t, m, b), v in sorted(per.items())]
+    return ["task", "method", "backend", "hours per 1M simulator frames", "runs"], rows
 
 
 def main() -> None:
