@@ -23,3 +23,7 @@ done
   --min_frames 250000 --overestimation td3-d1,ira
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report-all" --at 100000,250000 \
   --min_frames 100000
+# report-ira-td3/: IRA vs TD3 alone (finished runs), so that the normalised average and the
+# rliable aggregates cover every task both have (TD3 d=1 ran on cheetah-run only).
+.venv/bin/python tools/report.py "$out"/runs/*/ira "$out"/runs/*/td3 --out "$out/report-ira-td3" \
+  --at 100000,250000 --min_frames 250000
