@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ira import configlib, losses
+from ira import native_update as nu
 from ira.buffers import ActionBuffer, Batch
 from ira.networks import Actor, EnsembleCritic, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
@@ -83,9 +84,7 @@ class Agent:
         self.backend = agent.backend
         self._native = None
         if self.backend == "native":
-            from ira.native_update import NativeUpdate
-
-            self._native = NativeUpdate(self)
+            self._native = nu.NativeUpdate(self)
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -137,15 +136,14 @@ class Agent:
         """One gradient update on `batch`; returns detached scalar metrics if asked."""
         obs, action = batch.obs, batch.action
         update_actor = (self.num_updates + 1) % self.policy_delay == 0
-        if self._native is not None:
-            return self._update_native(batch, update_actor, want_metrics)
         guided = (self.uses_retrieval and self.num_updates >= self.warmup_updates
                   and self.action_buffer.size > self.k)
-        need_pi = update_actor or guided
-        pi = self.actor(obs) if need_pi else None  # reused by the actor step below
-
         if self.uses_retrieval and self.buffer_fill == "minibatch":
             self.action_buffer.add(action)  # the authors' code fills A with batch actions
+        if self._native is not None:
+            return self._update_native(batch, update_actor, guided, want_metrics)
+        need_pi = update_actor or guided
+        pi = self.actor(obs) if need_pi else None  # reused by the actor step below
         retrieved = self.retrieve(obs, pi.detach()) if guided else None
 
         # ---- critic step: TD error (Eq. 10) plus the representation term.
@@ -216,25 +214,29 @@ class Agent:
             if self.uses_retrieval:
                 m["train/mu"] = torch.tensor(mu)
             if retrieved is not None:
-                m["ira/distance_mean"] = retrieved["distances"].mean()
-                m["ira/distance_kth"] = retrieved["distances"][:, -1].mean()
-                m["ira/pi_minus_opt"] = (pi.detach() - retrieved["a_opt"]).abs().mean()
-                if "target_q" in retrieved:
-                    tq = retrieved["target_q"]
-                    m["ira/neighbour_q_mean"] = tq.mean()
-                    m["ira/neighbour_q_spread"] = (tq.max(1).values - tq.min(1).values).mean()
-                    m["ira/opt_is_nearest"] = (retrieved["opt"] == 0).float().mean()
+                m.update(self._retrieval_metrics(pi.detach(), retrieved["distances"],
+                                                 retrieved["a_opt"], retrieved.get("target_q"),
+                                                 retrieved.get("opt")))
         return m
 
-    def _update_native(self, batch: Batch, update_actor: bool,
+    @staticmethod
+    def _retrieval_metrics(pi: torch.Tensor, distances: torch.Tensor, a_opt: torch.Tensor,
+                           target_q: torch.Tensor | None, opt: torch.Tensor | None
+                           ) -> dict[str, torch.Tensor]:
+        """IRA's per-update metrics: pi, a_opt [B, A]; distances [B, K]; target_q [B, K] and
+        opt [B] when the neighbours were ranked (None for NNTD3)."""
+        m = {"ira/distance_mean": distances.mean(),
+             "ira/distance_kth": distances[:, -1].mean(),
+             "ira/pi_minus_opt": (pi - a_opt).abs().mean()}
+        if target_q is not None:
+            m["ira/neighbour_q_mean"] = target_q.mean()
+            m["ira/neighbour_q_spread"] = (target_q.max(1).values - target_q.min(1).values).mean()
+            m["ira/opt_is_nearest"] = (opt == 0).float().mean()
+        return m
+
+    def _update_native(self, batch: Batch, update_actor: bool, guided: bool,
                        want_metrics: bool) -> dict[str, torch.Tensor] | None:
         """The same update as above through ira/_update.c (agent.backend = "native")."""
-        from ira import native_update as nu
-
-        guided = (self.uses_retrieval and self.num_updates >= self.warmup_updates
-                  and self.action_buffer.size > self.k)
-        if self.uses_retrieval and self.buffer_fill == "minibatch":
-            self.action_buffer.add(batch.action)
         neighbours = res = None
         if guided:
             pi = self._native.policy(batch.obs)
@@ -247,12 +249,11 @@ class Agent:
         if not want_metrics:
             return None
         v = values.clone()
-        rep = self.representation if guided else "none"
         m = {"train/critic_loss": v[nu.M_CRITIC], "train/td_loss": v[nu.M_TD],
              "train/q1": v[nu.M_Q1], "train/target_q": v[nu.M_Y]}
         if self.critic.num_members > 1:
             m["train/q2"] = v[nu.M_Q2]
-        if rep == "rde":
+        if guided and self.representation == "rde":
             m["train/rde_loss"] = v[nu.M_RDE]
         if update_actor:
             m["train/actor_loss"] = v[nu.M_ACTOR]
@@ -261,15 +262,10 @@ class Agent:
         if self.uses_retrieval:
             m["train/mu"] = torch.tensor(mu)
         if guided:
-            native = self._native
-            m["ira/distance_mean"] = res.distances.mean()
-            m["ira/distance_kth"] = res.distances[:, -1].mean()
-            m["ira/pi_minus_opt"] = (native.pi - native.a_opt).abs().mean()
-            if self.k > 1:
-                tq, opt = native.target_q, native.opt
-                m["ira/neighbour_q_mean"] = tq.mean()
-                m["ira/neighbour_q_spread"] = (tq.max(1).values - tq.min(1).values).mean()
-                m["ira/opt_is_nearest"] = (opt == 0).float().mean()
+            ranked = self.k > 1
+            m.update(self._retrieval_metrics(
+                self._native.pi, res.distances, self._native.a_opt,
+                self._native.target_q if ranked else None, self._native.opt if ranked else None))
         return m
 
     # ------------------------------------------------------------------ state

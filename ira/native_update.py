@@ -184,19 +184,23 @@ class NativeUpdate:
         self.call = call
         self._obs: torch.Tensor | None = None
 
-    def _check(self, t: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _check(t: torch.Tensor) -> torch.Tensor:
+        """t as contiguous float32 (a copy only if it is not already)."""
         if t.dtype != torch.float32 or not t.is_contiguous():
             t = t.float().contiguous()
         return t
 
-    def policy(self, obs: torch.Tensor) -> torch.Tensor:
-        """pi(obs) [B, A] for a guided update's retrieval (a buffer the next call reuses)."""
-        obs = self._check(obs)
+    def _check_batch(self, obs: torch.Tensor) -> None:
         if obs.shape[0] != self.net.batch:
             raise ValueError(f"the native update was built for batches of {self.net.batch}, "
                              f"got {obs.shape[0]}")
+
+    def policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """pi(obs) [B, A] for a guided update's retrieval (a buffer the next call reuses)."""
+        self._check_batch(obs)
         self._obs = obs  # the update must see the same states
-        if self.lib.upd_policy(ctypes.byref(self.net), _ptr(obs), _ptr(self.pi)) != 0:
+        if self.lib.upd_policy(ctypes.byref(self.net), _ptr(self._check(obs)), _ptr(self.pi)):
             raise native.NativeBuildError("the native update has no sgemm_")
         return self.pi
 
@@ -209,16 +213,14 @@ class NativeUpdate:
         guided update `target_q`, `opt`, `sub` and `a_opt` hold its ranking.
         """
         agent = self.agent
+        self._check_batch(batch.obs)
+        if neighbours is not None and batch.obs is not self._obs:
+            raise ValueError("a guided native update needs policy(batch.obs) first")
         tensors = [self._check(t) for t in (batch.obs, batch.action, batch.reward,
                                              batch.discount, batch.next_obs, noise)]
-        if tensors[0].shape[0] != self.net.batch:
-            raise ValueError(f"the native update was built for batches of {self.net.batch}, "
-                             f"got {tensors[0].shape[0]}")
         c = self.call
         c.guided = int(neighbours is not None)
         if neighbours is not None:
-            if self._obs is None or self._obs.data_ptr() != tensors[0].data_ptr():
-                raise ValueError("a guided native update needs policy(batch.obs) first")
             neighbours = self._check(neighbours)
             tensors.append(neighbours)
             c.neighbours, c.mu = _ptr(neighbours), mu
