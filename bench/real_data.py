@@ -6,7 +6,9 @@ Loads the run's checkpoint (networks, optimisers, replay buffer, explored-action
 rebuilds the exact k-NN index over its explored actions and times, interleaved over
 `--rounds` rounds, 1 torch thread:
 - the k-NN search of pi(s) for 256 replay states (what an update does), with one action
-  added to the buffer per search (index upkeep included), vs `torch.cdist(p=inf)` + topk;
+  added to the buffer per search (index upkeep included), with the engine the run uses
+  (KNNIndex's choice for its d) and with each native engine forced (bitmap, boxes), vs
+  `torch.cdist(p=inf)` + topk;
 - a whole IRA update on the run's replay buffer, vs the same update on tools/bench.py's
   synthetic data (random replay, n = 2e5 independently saturated actions).
 Also prints how far the real queries are from their neighbours, and the index's work
@@ -29,16 +31,18 @@ sys.path.insert(0, ROOT)
 import bench_retrieval  # noqa: E402
 
 import bench  # noqa: E402
+from ira import configlib  # noqa: E402
 from ira.agent import Agent  # noqa: E402
 from ira.buffers import ActionBuffer, ReplayBuffer  # noqa: E402
 from ira.loop import build_index  # noqa: E402
+from ira.retrieval import KNNIndex  # noqa: E402
 
 B = 256
 
 
 def load_run(workdir: str):
     with open(os.path.join(workdir, "config.json")) as f:
-        config = config_dict.ConfigDict(json.load(f))
+        config = config_dict.ConfigDict(configlib.with_added_keys(json.load(f)))
     state = torch.load(os.path.join(workdir, "checkpoint.pt"), weights_only=True)
     obs_dim, act_dim = state["replay"]["obs"].shape[1], state["action_buffer"]["data"].shape[1]
     replay = ReplayBuffer(config.agent.replay_size, obs_dim, act_dim, seed=0)
@@ -67,13 +71,23 @@ def main() -> None:
         buf.add(stream[i % stream.shape[0]])
         return index.search(queries, k)
 
-    times = {"search, real": [], "cdist, real": [], "update, real": [],
+    engines = {e: KNNIndex(buf, metric=index.metric, engine=e) for e in ("bitmap", "boxes")}
+    times = {"search, real": [], "search, real, bitmap engine": [],
+             "search, real, box engine": [], "cdist, real": [], "update, real": [],
              "update, synthetic": []}
     queries = [agent.actor(replay.sample(B).obs).detach() for _ in range(a.rounds)]
     index.search_stats(reset=True)
     counter = 0
     for r in range(a.rounds + 1):  # round 0 is a warm-up
         q = queries[r % a.rounds]
+        for name, other in zip(("bitmap", "box"), engines.values()):
+            t = time.perf_counter()
+            for _ in range(10):
+                buf.add(stream[counter % stream.shape[0]])
+                counter += 1
+                other_res = other.search(q, k)
+            times[f"search, real, {name} engine"].append((time.perf_counter() - t) / 10)
+            assert torch.equal(other_res.slots, index.search(q, k).slots), name
         t = time.perf_counter()
         for _ in range(10):
             res = real_search(counter, q)
@@ -99,8 +113,8 @@ def main() -> None:
           f"k = {k}, 1 thread, {a.rounds} rounds")
     print(f"neighbour distances (L-inf) of pi(s): nearest median {dist[:, 0].median():.3f}, "
           f"k-th median {dist[:, -1].median():.3f}")
-    print(f"index work per query: {stats['candidates'] / (searches * B):.0f} exact checks, "
-          f"{stats['chunks'] / (searches * B):.1f} chunks filtered")
+    print(f"engine {index.engine}; index work per query: "
+          f"{stats['candidates'] / (searches * B):.0f} exact checks")
     med = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     for name, ms in med.items():
         print(f"{name:20} {ms:8.2f} ms")

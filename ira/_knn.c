@@ -2,7 +2,9 @@
  *
  * Compiled on first use by ira/retrieval.py (gcc -O3 -march=native -ffp-contract=off) and
  * called through ctypes on tensor data pointers; ira/retrieval.py's module docstring gives
- * the algorithm and the argument for exactness. In short:
+ * the algorithm and the argument for exactness. Two engines: the bitmap index (knn_*, for
+ * action dimensions above 12) and the box engine (kbox_*, at the end of this file). The
+ * bitmap index, in short:
  *
  *   For every dimension j the index keeps nb[j] sorted boundaries beta[j][0..nb-1] and, for
  *   every boundary i, a bitmap G[j][i] over buffer slots: bit s is set iff
@@ -30,7 +32,7 @@
 #include <immintrin.h>
 #endif
 
-#define KNN_ABI 7
+#define KNN_ABI 8
 #define CHUNK 4096                /* slots per chunk */
 #define WORDS (CHUNK / 64)        /* uint64 words per bitmap per chunk */
 #define BLOCK_WORDS 8             /* one 512-bit block = 512 slots */
@@ -877,5 +879,468 @@ int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const floa
     x.Q = Q, x.B = B, x.out_d = out_d, x.out_s = out_s, x.stats = stats, x.flags = flags;
     x.block = block > 0 ? block : 64;
     parallel_for(nthreads, (B + x.block - 1) / x.block, search_task, &x);
+    return x.status;
+}
+
+/* ================================================================== the box engine
+ *
+ * A second index over the same buffer for low action dimension (ira/retrieval.py chooses
+ * it by d; its docstring has the argument for exactness). The buffer's points are copied,
+ * in a spatial order, into blocks of BL points, BL blocks forming a superblock of SP
+ * points: a k-d partition (median splits on the dimension of largest spread, at multiples
+ * of SP while a range holds more, then of BL) makes each block and superblock a tight box.
+ * Boxes are stored as [lo, hi] per dimension, structure of arrays, so that one AVX-512
+ * vector tests 16 boxes. Points written since that snapshot go to a tail, time-ordered,
+ * in blocks and superblocks of their own whose boxes grow as points arrive; an overwritten
+ * slot's old entry is switched off in its block's lane mask (boxes never shrink, so they
+ * stay supersets). The snapshot is rebuilt when the tail is full (the caller decides).
+ *
+ * Search, per query: a lower bound on the distance to every superblock box, the nearest
+ * superblock first, then every superblock whose bound does not exceed the current k-th
+ * distance, inside it every such block, inside those the exact distances of all 16 lanes
+ * at once. Slots arrive in no particular order, so the top-k list orders by (distance,
+ * slot) itself: that is the tie rule. A box's bound is computed with the same float
+ * operations as the distance, with the gap to the box in place of each |q_j - a_j|; as
+ * fl(q - a) is monotone in a, and sums and maxima are monotone in each term, it never
+ * exceeds the distance of any point inside. */
+
+#define BL 16       /* points per block: one vector per dimension */
+#define SB 16       /* blocks per superblock */
+#define SP (BL * SB)
+#define KB_MAX_DIM 64
+#define KB_SPLIT 8  /* more candidate superblocks than this: visit the nearer half first */
+
+typedef struct {
+    int32_t d;
+    int64_t capacity;
+    int64_t tail_cap;   /* points the tail can hold (a multiple of SP) */
+    int64_t nsup_max;   /* superblocks the arrays hold: snapshot + tail, a multiple of 16 */
+    int64_t nsnap_sup;  /* superblocks of the current snapshot */
+    int64_t ntail;      /* points in the tail */
+    float *pts;         /* [nsup_max * SB][d][BL] coordinates of each block's points */
+    int64_t *slot;      /* [nsup_max * SP] slot of each entry */
+    uint32_t *valid;    /* [nsup_max * SB] live lanes of each block */
+    float *blo, *bhi;   /* [nsup_max][d][SB] block boxes */
+    float *slo, *shi;   /* [d][nsup_max] superblock boxes */
+    int64_t *bmin;      /* [nsup_max * SB] smallest slot each block ever held */
+    int64_t *smin;      /* [nsup_max] the same per superblock */
+    int64_t *pos;       /* [capacity] entry holding each slot, -1 if none */
+    int64_t *order;     /* [capacity] build scratch */
+} kbox;
+
+void kbox_free(kbox *b) {
+    if (!b) return;
+    free(b->pts), free(b->slot), free(b->valid), free(b->blo), free(b->bhi);
+    free(b->slo), free(b->shi), free(b->pos), free(b->order), free(b->bmin), free(b->smin);
+    free(b);
+}
+
+/* An empty index for a buffer of `capacity` slots of d floats, with a tail of at most
+ * tail_cap points; NULL if memory is short. */
+kbox *kbox_new(int64_t capacity, int32_t d, int64_t tail_cap) {
+    if (d < 1 || d > KB_MAX_DIM || capacity < 1) return NULL;
+    kbox *b = (kbox *)calloc(1, sizeof(kbox));
+    if (!b) return NULL;
+    b->d = d, b->capacity = capacity;
+    b->tail_cap = (tail_cap + SP - 1) / SP * SP;
+    int64_t nsup = (capacity + SP - 1) / SP + b->tail_cap / SP;
+    b->nsup_max = (nsup + 15) / 16 * 16;
+    int64_t nblk = b->nsup_max * SB, npt = b->nsup_max * SP;
+    b->pts = (float *)malloc(sizeof(float) * npt * d);
+    b->slot = (int64_t *)malloc(sizeof(int64_t) * npt);
+    b->valid = (uint32_t *)calloc(nblk, sizeof(uint32_t));
+    b->blo = (float *)malloc(sizeof(float) * nblk * d);
+    b->bhi = (float *)malloc(sizeof(float) * nblk * d);
+    b->slo = (float *)malloc(sizeof(float) * b->nsup_max * d);
+    b->shi = (float *)malloc(sizeof(float) * b->nsup_max * d);
+    b->bmin = (int64_t *)malloc(sizeof(int64_t) * nblk);
+    b->smin = (int64_t *)malloc(sizeof(int64_t) * b->nsup_max);
+    b->pos = (int64_t *)malloc(sizeof(int64_t) * (capacity > 0 ? capacity : 1));
+    b->order = (int64_t *)malloc(sizeof(int64_t) * (capacity > 0 ? capacity : 1));
+    if (!b->pts || !b->slot || !b->valid || !b->blo || !b->bhi || !b->slo || !b->shi ||
+        !b->pos || !b->order || !b->bmin || !b->smin) {
+        kbox_free(b);
+        return NULL;
+    }
+    return b;
+}
+
+/* Whether slot s sorts before slot u by (coordinate j, slot): equal actions (many are,
+ * e.g. clipped at +-1) are thus split by slot, so that blocks of equal points hold runs of
+ * slots and a block whose smallest slot is too large can be skipped at a tie. */
+static inline int kb_before(const float *data, int d, int j, int64_t s, int64_t u) {
+    float a = data[s * d + j], b = data[u * d + j];
+    return a < b || (a == b && s < u);
+}
+
+/* Reorders o[lo..hi) so that o[nth] holds the element of rank nth by (coordinate j, slot),
+ * none after it before it in that order and none before it after. */
+static void kb_select(int64_t *o, int64_t lo, int64_t hi, int64_t nth, const float *data,
+                      int d, int j) {
+    uint64_t rng = 0x9E3779B97F4A7C15ull ^ (uint64_t)(hi - lo);
+    while (hi - lo > 1) {
+        rng ^= rng << 13, rng ^= rng >> 7, rng ^= rng << 17;
+        int64_t p = o[lo + (int64_t)(rng % (uint64_t)(hi - lo))];
+        int64_t lt = lo, i = lo, gt = hi; /* [lo,lt) before p, [lt,i) == p, [gt,hi) after */
+        while (i < gt) {
+            int64_t t = o[i];
+            if (kb_before(data, d, j, t, p)) o[i++] = o[lt], o[lt++] = t;
+            else if (t != p) o[i] = o[--gt], o[gt] = t;
+            else i++;
+        }
+        if (nth < lt) hi = lt;
+        else if (nth >= gt) lo = gt;
+        else return;
+    }
+}
+
+/* The k-d order of o[lo..hi): ranges of more than SP points split at a multiple of SP
+ * (so every superblock is one subtree), smaller ones at a multiple of BL. */
+static void kb_partition(int64_t *o, int64_t lo, int64_t hi, const float *data, int d) {
+    while (hi - lo > BL) {
+        int64_t g = hi - lo > SP ? SP : BL;
+        int64_t half = (hi - lo + 1) / 2;
+        int64_t mid = lo + (half + g - 1) / g * g;
+        if (mid >= hi) mid = hi - g;
+        float mn[KB_MAX_DIM], mx[KB_MAX_DIM];
+        for (int j = 0; j < d; j++) mn[j] = INFINITY, mx[j] = -INFINITY;
+        for (int64_t i = lo; i < hi; i++) { /* one pass over the rows */
+            const float *a = data + o[i] * d;
+            for (int j = 0; j < d; j++)
+                mn[j] = a[j] < mn[j] ? a[j] : mn[j], mx[j] = a[j] > mx[j] ? a[j] : mx[j];
+        }
+        int best = 0;
+        float spread = -1.0f;
+        for (int j = 0; j < d; j++)
+            if (mx[j] - mn[j] > spread) spread = mx[j] - mn[j], best = j;
+        kb_select(o, lo, hi, mid, data, d, best);
+        kb_partition(o, lo, mid, data, d); /* depth ~ log2(n / BL) */
+        lo = mid;
+    }
+}
+
+static inline void kb_box_add(float *lo, float *hi, size_t stride, int d, const float *a) {
+    for (int j = 0; j < d; j++) {
+        lo[j * stride] = a[j] < lo[j * stride] ? a[j] : lo[j * stride];
+        hi[j * stride] = a[j] > hi[j * stride] ? a[j] : hi[j * stride];
+    }
+}
+
+/* Puts (slot s, coordinates a) at entry e and grows its boxes. */
+static inline void kb_place(kbox *b, int64_t e, int64_t s, const float *a) {
+    int d = b->d;
+    int64_t blk = e / BL, sup = e / SP;
+    int lane = (int)(e % BL);
+    for (int j = 0; j < d; j++) b->pts[(blk * d + j) * BL + lane] = a[j];
+    b->slot[e] = s;
+    b->valid[blk] |= 1u << lane;
+    b->pos[s] = e;
+    b->bmin[blk] = s < b->bmin[blk] ? s : b->bmin[blk];
+    b->smin[sup] = s < b->smin[sup] ? s : b->smin[sup];
+    kb_box_add(b->blo + (size_t)sup * d * SB + blk % SB, b->bhi + (size_t)sup * d * SB + blk % SB,
+               SB, d, a);
+    kb_box_add(b->slo + sup, b->shi + sup, (size_t)b->nsup_max, d, a);
+}
+
+static void kb_clear(kbox *b, int64_t sup0, int64_t sup1) {
+    int d = b->d;
+    for (int64_t s = sup0; s < sup1; s++) {
+        for (int j = 0; j < d; j++) {
+            b->slo[j * b->nsup_max + s] = INFINITY, b->shi[j * b->nsup_max + s] = -INFINITY;
+            for (int u = 0; u < SB; u++) {
+                b->blo[((size_t)s * d + j) * SB + u] = INFINITY;
+                b->bhi[((size_t)s * d + j) * SB + u] = -INFINITY;
+            }
+        }
+        memset(b->valid + s * SB, 0, sizeof(uint32_t) * SB);
+        b->smin[s] = INT64_MAX;
+        for (int u = 0; u < SB; u++) b->bmin[s * SB + u] = INT64_MAX;
+    }
+}
+
+/* Snapshot of slots 0..n-1 of data [capacity][d]; empties the tail. Returns the number of
+ * non-finite coordinates (the index is then unusable until rebuilt). */
+int64_t kbox_build(kbox *b, const float *data, int64_t n) {
+    int d = b->d;
+    int64_t bad = 0;
+    for (int64_t i = 0; i < n * d; i++) bad += !isfinite(data[i]);
+    if (bad) return bad;
+    for (int64_t s = 0; s < b->capacity; s++) b->pos[s] = -1;
+    for (int64_t s = 0; s < n; s++) b->order[s] = s;
+    kb_partition(b->order, 0, n, data, d);
+    b->nsnap_sup = (n + SP - 1) / SP;
+    b->ntail = 0;
+    kb_clear(b, 0, b->nsup_max);
+    for (int64_t e = 0; e < n; e++) kb_place(b, e, b->order[e], data + b->order[e] * d);
+    return 0;
+}
+
+/* Follows the `count` slots start, start+1, ... (mod capacity) that were overwritten: their
+ * old entries go dark, the new values join the tail. Returns the number of non-finite
+ * coordinates, or -1 if the tail is full (rebuild instead). */
+int64_t kbox_update(kbox *b, const float *data, int64_t start, int64_t count) {
+    int d = b->d;
+    if (b->ntail + count > b->tail_cap) return -1;
+    int64_t bad = 0;
+    for (int64_t r = 0; r < count; r++) {
+        int64_t s = (start + r) % b->capacity;
+        const float *a = data + s * d;
+        for (int j = 0; j < d; j++) bad += !isfinite(a[j]);
+        int64_t e = b->pos[s];
+        if (e >= 0) b->valid[e / BL] &= ~(1u << (e % BL));
+        kb_place(b, b->nsnap_sup * SP + b->ntail++, s, a);
+    }
+    return bad;
+}
+
+int64_t kbox_tail(const kbox *b) { return b->ntail; }
+
+typedef struct {
+    const kbox *b;
+    const float *Q;
+    int64_t B;
+    int k, metric, block;
+    float *out_d;
+    int64_t *out_s;
+    int64_t *stats;
+    int64_t status;
+} kb_ctx;
+
+typedef struct {
+    float *hd;
+    int64_t *hs;
+    int count, k;
+} kb_top;
+
+static inline float kb_kth(const kb_top *t) { return t->count < t->k ? INFINITY : t->hd[t->k - 1]; }
+
+/* Whether a box at lower bound lb whose smallest slot is smin may hold a point that enters
+ * the list: one strictly closer than the k-th, or tied with it at a smaller slot. */
+static inline int kb_may(const kb_top *t, float lb, int64_t smin) {
+    if (t->count < t->k) return 1;
+    float kth = t->hd[t->k - 1];
+    return lb < kth || (lb == kth && smin < t->hs[t->k - 1]);
+}
+
+/* Offers (dist, slot) to the list, ordered by (distance, slot). */
+static inline void kb_push(kb_top *t, float dist, int64_t slot) {
+    int k = t->k;
+    float *hd = t->hd;
+    int64_t *hs = t->hs;
+    if (t->count == k && !(dist < hd[k - 1] || (dist == hd[k - 1] && slot < hs[k - 1]))) return;
+    int p = t->count < k ? t->count++ : k - 1;
+    while (p > 0 && (hd[p - 1] > dist || (hd[p - 1] == dist && hs[p - 1] > slot))) {
+        hd[p] = hd[p - 1], hs[p] = hs[p - 1];
+        p--;
+    }
+    hd[p] = dist, hs[p] = slot;
+}
+
+#if defined(__AVX512F__)
+/* Lower bounds of the distance from q to 16 boxes (lo/hi: dimension j at j * stride). */
+static inline __m512 kb_gap16(const float *q, const float *lo, const float *hi, size_t stride,
+                              int d, int metric) {
+    __m512 a = _mm512_setzero_ps(), z = _mm512_setzero_ps();
+    for (int j = 0; j < d; j++) {
+        __m512 vq = _mm512_set1_ps(q[j]);
+        __m512 g = _mm512_max_ps(_mm512_sub_ps(_mm512_loadu_ps(lo + j * stride), vq),
+                                 _mm512_sub_ps(vq, _mm512_loadu_ps(hi + j * stride)));
+        g = _mm512_max_ps(g, z);
+        if (metric == METRIC_LINF) a = _mm512_max_ps(a, g);
+        else if (metric == METRIC_L1) a = _mm512_add_ps(a, g);
+        else a = _mm512_add_ps(a, _mm512_mul_ps(g, g));
+    }
+    return a;
+}
+#endif
+
+/* Scalar bound for one box (the same operations). */
+static inline float kb_gap1(const float *q, const float *lo, const float *hi, size_t stride,
+                            int d, int metric) {
+    float a = 0.0f;
+    for (int j = 0; j < d; j++) {
+        float g1 = lo[j * stride] - q[j], g2 = q[j] - hi[j * stride];
+        float g = g1 > g2 ? g1 : g2;
+        g = g > 0.0f ? g : 0.0f;
+        if (metric == METRIC_LINF) a = g > a ? g : a;
+        else if (metric == METRIC_L1) a = a + g;
+        else { float g2s = g * g; a = a + g2s; }
+    }
+    return a;
+}
+
+/* Exact distances of block blk's live lanes; the ones that beat the k-th enter the list. */
+static inline void kb_block(const kbox *b, int64_t blk, const float *q, int metric, kb_top *t,
+                            int64_t *stats) {
+    int d = b->d;
+    const float *p = b->pts + (size_t)blk * d * BL;
+    uint32_t live = b->valid[blk];
+    float dist[BL];
+#if defined(__AVX512F__)
+    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
+    __m512 a = _mm512_setzero_ps();
+    for (int j = 0; j < d; j++) {
+        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(p + j * BL));
+        if (metric == METRIC_LINF) a = _mm512_max_ps(a, _mm512_and_ps(e, absmask));
+        else if (metric == METRIC_L1) a = _mm512_add_ps(a, _mm512_and_ps(e, absmask));
+        else a = _mm512_add_ps(a, _mm512_mul_ps(e, e));
+    }
+    live &= _mm512_cmp_ps_mask(a, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ);
+    _mm512_storeu_ps(dist, a);
+#else
+    for (int u = 0; u < BL; u++) {
+        float s = 0.0f;
+        for (int j = 0; j < d; j++) {
+            float e = q[j] - p[j * BL + u];
+            if (metric == METRIC_LINF) { e = fabsf(e); s = e > s ? e : s; }
+            else if (metric == METRIC_L1) s = s + fabsf(e);
+            else { float e2 = e * e; s = s + e2; }
+        }
+        dist[u] = s;
+    }
+    float kth = kb_kth(t);
+    for (int u = 0; u < BL; u++) if (!(dist[u] <= kth)) live &= ~(1u << u);
+#endif
+    stats[ST_CANDIDATES] += BL;
+    for (; live; live &= live - 1) {
+        int u = __builtin_ctz(live);
+        kb_push(t, dist[u], b->slot[blk * BL + u]);
+        stats[ST_PUSHES]++;
+    }
+}
+
+/* Visit order of boxes: nearest bound first, at equal bounds the smaller slots first. */
+static inline int kb_sooner(float lb1, int64_t m1, float lb2, int64_t m2) {
+    return lb1 < lb2 || (lb1 == lb2 && m1 < m2);
+}
+
+/* Superblock s: each block whose box may hold a point that beats the k-th, nearest first. */
+static inline void kb_super(const kbox *b, int64_t s, const float *q, int metric, kb_top *t,
+                            int64_t *stats) {
+    int d = b->d;
+    const float *lo = b->blo + (size_t)s * d * SB, *hi = b->bhi + (size_t)s * d * SB;
+    const uint32_t *valid = b->valid + s * SB;
+    const int64_t *bmin = b->bmin + s * SB;
+    float lb[SB];
+    uint32_t cand = 0; /* blocks with live points and a bound <= the k-th */
+#if defined(__AVX512F__)
+    __m512 v = kb_gap16(q, lo, hi, SB, d, metric);
+    __m512i live = _mm512_loadu_si512((const void *)valid);
+    cand = _mm512_cmp_ps_mask(v, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ) &
+           _mm512_test_epi32_mask(live, live);
+    _mm512_storeu_ps(lb, v);
+#else
+    float kth = kb_kth(t);
+    for (int u = 0; u < SB; u++) {
+        lb[u] = kb_gap1(q, lo + u, hi + u, SB, d, metric);
+        cand |= (uint32_t)(valid[u] != 0 && lb[u] <= kth) << u;
+    }
+#endif
+    stats[ST_CHUNKS]++;
+    int idx[SB], n = 0;
+    for (; cand; cand &= cand - 1) {
+        int u = __builtin_ctz(cand), p = n++;
+        while (p > 0 && kb_sooner(lb[u], bmin[u], lb[idx[p - 1]], bmin[idx[p - 1]]))
+            idx[p] = idx[p - 1], p--;
+        idx[p] = u;
+    }
+    for (int i = 0; i < n; i++) {
+        if (!kb_may(t, lb[idx[i]], bmin[idx[i]])) continue;
+        stats[ST_TERMS]++;
+        kb_block(b, s * SB + idx[i], q, metric, t, stats);
+    }
+}
+
+static void kb_task(void *arg, int64_t task) {
+    kb_ctx *x = (kb_ctx *)arg;
+    const kbox *b = x->b;
+    int d = b->d;
+    int64_t nsup = b->nsnap_sup + (b->ntail + SP - 1) / SP;
+    int64_t nvec = (nsup + 15) / 16 * 16; /* within nsup_max; unused ones are empty boxes */
+    int64_t stats[ST_N] = {0};
+    float *lb = (float *)malloc(sizeof(float) * (nvec > 0 ? nvec : 1));
+    int32_t *next = (int32_t *)malloc(sizeof(int32_t) * (nvec > 0 ? nvec : 1));
+    if (!lb || !next) {
+        free(lb), free(next);
+        __atomic_store_n(&x->status, -1, __ATOMIC_RELAXED);
+        return;
+    }
+    int64_t q0 = task * x->block, q1 = q0 + x->block < x->B ? q0 + x->block : x->B;
+    for (int64_t qi = q0; qi < q1; qi++) {
+        const float *q = x->Q + qi * d;
+        kb_top t = {x->out_d + qi * x->k, x->out_s + qi * x->k, 0, x->k};
+        for (int64_t s = 0; s < nvec; s += 16) {
+#if defined(__AVX512F__)
+            _mm512_storeu_ps(lb + s, kb_gap16(q, b->slo + s, b->shi + s, (size_t)b->nsup_max, d,
+                                              x->metric));
+#else
+            for (int u = 0; u < 16; u++)
+                lb[s + u] = kb_gap1(q, b->slo + s + u, b->shi + s + u, (size_t)b->nsup_max, d,
+                                    x->metric);
+#endif
+        }
+        /* the nearest superblock first (a first k-th), then the others whose bound does
+         * not exceed it: the nearer half of those first, then the rest, in order */
+        int64_t best = 0, nc = 0;
+#if defined(__AVX512F__)
+        __m512 vm = _mm512_set1_ps(INFINITY);
+        for (int64_t s = 0; s < nvec; s += 16) vm = _mm512_min_ps(vm, _mm512_loadu_ps(lb + s));
+        float m = _mm512_reduce_min_ps(vm);
+        for (int64_t s = 0; s < nvec; s += 16) {
+            __mmask16 hit = _mm512_cmp_ps_mask(_mm512_loadu_ps(lb + s), _mm512_set1_ps(m), _CMP_EQ_OQ);
+            if (hit) { best = s + __builtin_ctz(hit); break; }
+        }
+#else
+        for (int64_t s = 1; s < nsup; s++) best = lb[s] < lb[best] ? s : best;
+#endif
+        kb_super(b, best, q, x->metric, &t, stats);
+        lb[best] = -1.0f; /* done (bounds are never negative) */
+        float lim = kb_kth(&t), lbmin = INFINITY;
+#if defined(__AVX512F__)
+        const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        __m512 vmin = _mm512_set1_ps(INFINITY);
+        for (int64_t s = 0; s < nvec; s += 16) { /* padding boxes are empty: bound inf */
+            __m512 v = _mm512_loadu_ps(lb + s);
+            __mmask16 keep = _mm512_cmp_ps_mask(v, _mm512_setzero_ps(), _CMP_GE_OQ) &
+                             _mm512_cmp_ps_mask(v, _mm512_set1_ps(lim), _CMP_LE_OQ);
+            _mm512_mask_compressstoreu_epi32(next + nc, keep,
+                                             _mm512_add_epi32(iota, _mm512_set1_epi32((int)s)));
+            nc += __builtin_popcount(keep);
+            vmin = _mm512_mask_min_ps(vmin, keep, vmin, v);
+        }
+        lbmin = _mm512_reduce_min_ps(vmin);
+#else
+        for (int64_t s = 0; s < nsup; s++) {
+            float v = lb[s];
+            int keep = v >= 0.0f && v <= lim;
+            next[nc] = (int32_t)s, nc += keep; /* branch-free */
+            lbmin = keep && v < lbmin ? v : lbmin;
+        }
+#endif
+        float mid = nc > KB_SPLIT ? lbmin + 0.5f * (lim - lbmin) : INFINITY;
+        for (int pass = 0; pass < 2; pass++) {
+            for (int64_t i = 0; i < nc; i++) {
+                int64_t s = next[i];
+                if (pass == 0 ? !(lb[s] <= mid) : lb[s] < 0.0f) continue;
+                if (kb_may(&t, lb[s], b->smin[s])) kb_super(b, s, q, x->metric, &t, stats);
+                lb[s] = -1.0f;
+            }
+            if (mid == INFINITY) break;
+        }
+        if (t.count < x->k) __atomic_store_n(&x->status, -2, __ATOMIC_RELAXED);
+    }
+    free(lb), free(next);
+    if (x->stats)
+        for (int i = 0; i < ST_N; i++) __atomic_fetch_add(&x->stats[i], stats[i], __ATOMIC_RELAXED);
+}
+
+/* Exact k nearest neighbours of the B queries Q [B][d] among the index's live entries
+ * (which must number >= k): out_d [B][k] ascending (l2: squared), out_s [B][k], ties
+ * broken by the smaller slot. Returns 0, -1 if memory is short, -2 if fewer than k were
+ * found (the index did not hold k points). */
+int64_t kbox_search(const kbox *b, const float *Q, int64_t B, int32_t k, int32_t metric,
+                    float *out_d, int64_t *out_s, int32_t nthreads, int64_t *stats) {
+    kb_ctx x = {b, Q, B, k, metric, 16, out_d, out_s, stats, 0};
+    parallel_for(nthreads, (B + x.block - 1) / x.block, kb_task, &x);
     return x.status;
 }

@@ -24,12 +24,38 @@ but other engines (cdist, a GPU kernel) agree only up to ties within a few ulps.
 by s because square roots are not correctly rounded everywhere (torch's float32 sqrt on the
 CPU can differ from IEEE's by an ulp), while s is.
 
-The native engine (CPU, ira/_knn.c)
------------------------------------
-Index: per dimension j up to `nbmax` sorted boundaries beta_j0 < beta_j1 < ... (quantiles of
-a sample of the buffer; a value holding a large share of the points, like actions clipped to
-exactly +-1, gets a bin of its own) and for every boundary a bitmap over slots,
-G[j][i] = {s : data[s, j] >= beta_ji}, stored by chunks of 4096 slots.
+The native engines (CPU, ira/_knn.c)
+------------------------------------
+Two indexes answer the same searches exactly; KNNIndex picks by the action dimension
+(`engine="auto"`: boxes for d <= 12, bitmaps above, from `tools/bench_retrieval.py
+--engines bitmap,boxes`; either can be forced with `engine=`).
+
+Boxes (d <= 12). The buffer's actions are copied in a k-d order (median splits on the
+dimension of largest spread, by (coordinate, slot) so that equal actions are split by
+slot) into blocks of 16 points, 16 blocks forming a superblock, each with its bounding box
+and smallest slot; coordinates and boxes are stored by dimension so that one AVX-512
+instruction treats 16 points or 16 boxes. A search computes, for each query, a lower bound
+on its distance to every superblock box, checks the nearest superblock, and then, nearer
+half first, every superblock and inside it every block whose bound does not exceed the
+current k-th distance (or equals it while the box's smallest slot is below the k-th's
+slot), and the exact distances of all 16 points of such a block at once. The list is kept
+in (distance, slot) order, which is the tie rule. Why the bound is safe: for a box [lo_j,
+hi_j] the gap g_j = max(fl(lo_j - q_j), fl(q_j - hi_j), 0) is at most |fl(q_j - a_j)| for
+every a_j in it (fl(q - a) is monotone in a), and the bound combines the g_j with the same
+operations as the distance (max, or the sequential sum of g_j or of fl(g_j g_j)), which are
+monotone in each term; so no point in a box is closer than its bound, and a skipped box
+holds nothing that could enter the list. Upkeep: inserts since the snapshot go to a tail of
+up to 4096 points (a quarter of the buffer while it is small) in blocks of their own, in
+time order, whose boxes grow with each point; the old entry of an overwritten slot is
+switched off in its block's lane mask (boxes never shrink, so they stay supersets). A full
+tail triggers a new snapshot (~30-70 ms at n = 2e5, i.e. ~10-20 us per insert amortised).
+Trained policies' actions sit in tight clusters, which boxes fit well: on the study's runs
+the box engine checks ~350 points per query and searches 4-5x faster than the bitmaps.
+
+Bitmaps (d > 12). Index: per dimension j up to `nbmax` sorted boundaries beta_j0 < beta_j1
+< ... (quantiles of a sample of the buffer; a value holding a large share of the points,
+like actions clipped to exactly +-1, gets a bin of its own) and for every boundary a
+bitmap over slots, G[j][i] = {s : data[s, j] >= beta_ji}, stored by chunks of 4096 slots.
 
 Filter: a point at distance < t from q has |e_j| < t in every dimension (the max, or a sum of
 non-negative terms, is never below one of its terms, also after rounding; for L2 a margin of
@@ -59,7 +85,7 @@ smaller than the box |e_j| < t), so their survivors are often many: those are ch
 a time with AVX-512 from a by-dimension copy of the buffer that the index keeps for these
 metrics. They are exact but, at high d, an order of magnitude slower than L-inf.
 
-Why this is fast: L-inf is a conjunction over dimensions, and explored actions are often
+Why the bitmaps are fast: L-inf is a conjunction over dimensions, and explored actions are often
 saturated and clustered, which trees handle badly in high dimension (no single split
 separates them; scipy's cKDTree takes >1 s at d = 21), but a conjunction of bitmaps empties
 a chunk after ~10 ANDs.
@@ -71,9 +97,10 @@ actions were inserted since the last build as the buffer held then: at each doub
 fills, once per full turnover afterwards, i.e. < 1 us per insert amortised.
 
 State and checkpoints: the index holds no information beyond the buffer, and its results do
-not depend on the boundaries or the sample, so a rebuild from the buffer gives identical
-results: there is no state_dict. After `buffer.load_state_dict` (or any write to
-`buffer.data` not made through `buffer.add`) build a new index or call `rebuild()`.
+not depend on the boundaries, the sample, the k-d order or the tail, so a rebuild from the
+buffer gives identical results (with either engine): there is no state_dict. After
+`buffer.load_state_dict` (or any write to `buffer.data` not made through `buffer.add`)
+build a new index or call `rebuild()`.
 
 CUDA and backend="torch"
 ------------------------
@@ -92,6 +119,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import weakref
 from pathlib import Path
 from typing import Literal
 
@@ -103,13 +131,15 @@ from ira.native import NativeBuildError  # noqa: F401  (raised by load_native)
 
 Metric = Literal["linf", "l1", "l2"]
 Backend = Literal["auto", "native", "torch"]
+Engine = Literal["auto", "bitmap", "boxes"]
 
 METRICS: tuple[str, ...] = ("linf", "l1", "l2")
 BACKENDS: tuple[str, ...] = ("auto", "native", "torch")
+ENGINES: tuple[str, ...] = ("auto", "bitmap", "boxes")
 _METRIC_CODE = {"linf": 0, "l1": 1, "l2": 2}
 
 _SOURCE = Path(__file__).with_name("_knn.c")
-_ABI = 7  # must match KNN_ABI in _knn.c
+_ABI = 8  # must match KNN_ABI in _knn.c
 _MAX_NATIVE_DIM = 64  # the kernel's per-query term buffer holds 2 * 64 terms
 _SAMPLE_SIZE = 2048  # strided sample for the initial bound on the k-th distance
 _QUERY_BLOCK = 64  # queries per work item; each block streams the bitmaps once
@@ -117,6 +147,9 @@ _BOUNDARY_SAMPLE = 16384  # points used to choose the bin boundaries
 _MIN_REBUILD = 1024  # never re-choose boundaries more often than every this many inserts
 _BRUTE_CHUNK_ELEMS = 1 << 18  # brute force on the CPU: B * chunk distances at a time (L2-sized)
 _BRUTE_CHUNK_ELEMS_CUDA = 1 << 24  # on a GPU: fewer, larger launches
+_BOX_MAX_DIM = 12  # engine="auto": boxes up to this many action dimensions, bitmaps above
+_BOX_TAIL = 4096  # the box engine's tail: inserts between two snapshots, at most
+_BOX_SUPER = 256  # points per superblock (SP in _knn.c)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,6 +273,18 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.knn_update.restype = i64
     lib.knn_search.argtypes = [p, p, i64, p, i64, i32, i32, p, p, i32, i32, p, i32]
     lib.knn_search.restype = i64
+    lib.kbox_new.argtypes = [i64, i32, i64]
+    lib.kbox_new.restype = p
+    lib.kbox_free.argtypes = [p]
+    lib.kbox_free.restype = None
+    lib.kbox_build.argtypes = [p, p, i64]
+    lib.kbox_build.restype = i64
+    lib.kbox_update.argtypes = [p, p, i64, i64]
+    lib.kbox_update.restype = i64
+    lib.kbox_tail.argtypes = [p]
+    lib.kbox_tail.restype = i64
+    lib.kbox_search.argtypes = [p, p, i64, i32, i32, p, p, i32, p]
+    lib.kbox_search.restype = i64
 
 
 class _IndexStruct(ctypes.Structure):
@@ -292,10 +337,13 @@ class KNNIndex:
     """
 
     def __init__(self, buffer: ActionBuffer, metric: Metric = "linf",
-                 device: str | torch.device = "cpu", backend: Backend = "auto"):
+                 device: str | torch.device = "cpu", backend: Backend = "auto",
+                 engine: Engine = "auto"):
         _check_metric(metric)
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
+        if engine not in ENGINES:
+            raise ValueError(f"unknown engine {engine!r}: use one of {', '.join(ENGINES)}")
         self.buffer = buffer
         self.metric: str = metric
         self.device = torch.device(device)
@@ -315,7 +363,13 @@ class KNNIndex:
         if self.device.type == "cuda" and self.device.index is None:
             self.device = torch.device("cuda", torch.cuda.current_device())
         self.backend: str = backend
+        if engine == "auto":
+            engine = "boxes" if self.d <= _BOX_MAX_DIM else "bitmap"
+        # which native index answers the searches (None: brute force in torch)
+        self.engine: str | None = engine if backend == "native" else None
         self._lib = load_native() if backend == "native" else None
+        self._box: int | None = None  # the box engine's C object (kbox_new), freed with self
+        self._tail = 0  # box engine: inserts since its last snapshot
         self._seen = 0  # buffer.count when the index last caught up
         self._built_count = -1  # buffer.count at the last full (re)build; -1: never
         self._built_size = 0
@@ -344,6 +398,9 @@ class KNNIndex:
                 self._mirror.sync()
             self._seen = buf.count
             return
+        if self.engine == "boxes":
+            self._sync_boxes(new)
+            return
         due = buf.count - self._built_count >= max(self._built_size, _MIN_REBUILD)
         if self._built_count < 0 or (due and buf.size > 0):
             self._build_native()
@@ -358,6 +415,43 @@ class KNNIndex:
                 self._built_count = -1
                 raise ValueError("the action buffer holds NaN or inf actions: check what is "
                                  "added to it")
+
+    def _sync_boxes(self, new: int) -> None:
+        """Box engine: new actions join the tail; a fresh snapshot when the tail is full (or
+        holds more than a quarter of the buffer, whose boxes it would loosen)."""
+        buf = self.buffer
+        limit = min(_BOX_TAIL, max(_BOX_SUPER, buf.size // 4))
+        if self._built_count < 0 or new >= buf.capacity or self._tail + new > limit:
+            self._build_boxes()
+        elif new > 0:
+            start = (buf.ptr - new) % buf.capacity
+            bad = self._lib.kbox_update(self._box, buf.data.data_ptr(), start, new)
+            self._seen = buf.count
+            self._tail += new
+            if bad < 0:  # the tail is full after all: snapshot
+                self._build_boxes()
+            elif bad:
+                self._built_count = -1
+                raise ValueError("the action buffer holds NaN or inf actions: check what is "
+                                 "added to it")
+
+    def _build_boxes(self) -> None:
+        """Box engine: a snapshot of the whole buffer in k-d order (~30-70 ms at n = 2e5)."""
+        buf = self.buffer
+        if self._box is None:
+            box = self._lib.kbox_new(buf.capacity, self.d, _BOX_TAIL)
+            if not box:
+                raise MemoryError("not enough memory for the k-NN index of the action buffer")
+            self._box = box
+            weakref.finalize(self, self._lib.kbox_free, box)
+        bad = self._lib.kbox_build(self._box, buf.data.data_ptr(), buf.size)
+        self._seen = self._built_count = buf.count
+        self._built_size = buf.size
+        self._tail = 0
+        if bad:
+            self._built_count = -1
+            raise ValueError("the action buffer holds NaN or inf actions: check what is added "
+                             "to it")
 
     def _build_native(self) -> None:
         """Chooses the boundaries from a sample of the buffer and encodes every slot."""
@@ -421,8 +515,11 @@ class KNNIndex:
             return {}
         if self._stats is None or reset:
             self._stats = torch.zeros(self._lib.knn_stats_size(), dtype=torch.int64)
-        names = ("chunks", "terms", "candidates", "pushes", "term_builds", "fallbacks",
-                 "refilters")
+        if self.engine == "boxes":
+            names: tuple[str, ...] = ("superblocks", "blocks", "candidates", "pushes")
+        else:
+            names = ("chunks", "terms", "candidates", "pushes", "term_builds", "fallbacks",
+                     "refilters")
         return dict(zip(names, self._stats.tolist()))
 
     # ----------------------------------------------------------------------------- search
@@ -445,13 +542,20 @@ class KNNIndex:
         slots = torch.empty(b, k, dtype=torch.int64)
         if b == 0:
             return KNNResult(dist, slots)
-        status = self._lib.knn_search(
-            ctypes.byref(self._struct), self.buffer.data.data_ptr(), n, q.data_ptr(), b, k,
-            _METRIC_CODE[self.metric], dist.data_ptr(), slots.data_ptr(),
-            torch.get_num_threads(), _QUERY_BLOCK,
-            None if self._stats is None else self._stats.data_ptr(), self._test_flags)
-        if status < 0:
+        stats = None if self._stats is None else self._stats.data_ptr()
+        if self.engine == "boxes":
+            status = self._lib.kbox_search(self._box, q.data_ptr(), b, k,
+                                           _METRIC_CODE[self.metric], dist.data_ptr(),
+                                           slots.data_ptr(), torch.get_num_threads(), stats)
+        else:
+            status = self._lib.knn_search(
+                ctypes.byref(self._struct), self.buffer.data.data_ptr(), n, q.data_ptr(), b, k,
+                _METRIC_CODE[self.metric], dist.data_ptr(), slots.data_ptr(),
+                torch.get_num_threads(), _QUERY_BLOCK, stats, self._test_flags)
+        if status == -1:
             raise MemoryError("the native k-NN search could not allocate its work buffers")
+        if status < 0:  # the index held fewer than k live points: a bug, never a result
+            raise RuntimeError("the k-NN index lost track of the action buffer: please report")
         if self.metric == "l2":
             dist.sqrt_()  # the kernel ranks by the squared distance
         return KNNResult(dist, slots)

@@ -154,8 +154,9 @@ def test_brute_force_refusals():
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(d=st.integers(1, 21), kind=st.sampled_from(KINDS), metric=st.sampled_from(retrieval.METRICS),
-       seed=st.integers(0, 2**31 - 1), data=st.data())
-def test_native_matches_brute_force(d, kind, metric, seed, data):
+       engine=st.sampled_from(("bitmap", "boxes")), seed=st.integers(0, 2**31 - 1),
+       data=st.data())
+def test_native_matches_brute_force(d, kind, metric, engine, seed, data):
     n = data.draw(st.sampled_from([12, 50, 400, 3000, 9000]), label="n")
     k = data.draw(st.integers(1, min(16, n - 1)), label="k")
     capacity = data.draw(st.sampled_from([n, max(k + 1, n // 2), max(k + 1, n // 3)]))
@@ -164,7 +165,7 @@ def test_native_matches_brute_force(d, kind, metric, seed, data):
     buf.add(make_actions(kind, n // 2, d, gen))
     if buf.size < k + 1:
         buf.add(make_actions(kind, k + 1, d, gen))
-    index = KNNIndex(buf, metric=metric)
+    index = KNNIndex(buf, metric=metric, engine=engine)
     for _ in range(2):  # the buffer rolls (FIFO overwrite) between searches
         buf.add(make_actions(kind, data.draw(st.integers(1, n), label="inserts"), d, gen))
         outside = torch.rand(2, d, generator=gen) * 3 - 1.5  # queries may leave [-1, 1]
@@ -176,11 +177,14 @@ def test_native_matches_brute_force(d, kind, metric, seed, data):
             assert_same_up_to_ties(res, ref)
 
 
-@pytest.mark.parametrize("kind,d,n,b", [("saturated", 21, 500_000, 12), ("uniform", 6, 200_000, 24),
-                                        ("clustered", 12, 200_000, 12), ("corners", 2, 200_000, 8)])
-def test_native_exact_on_large_buffers(kind, d, n, b):
+@pytest.mark.parametrize("kind,d,n,b,engine", [("saturated", 21, 500_000, 12, "bitmap"),
+                                               ("uniform", 6, 200_000, 24, "boxes"),
+                                               ("saturated", 6, 200_000, 24, "bitmap"),
+                                               ("clustered", 12, 200_000, 12, "boxes"),
+                                               ("corners", 2, 200_000, 8, "boxes")])
+def test_native_exact_on_large_buffers(kind, d, n, b, engine):
     buf = filled_buffer(kind, n, d, seed=d)
-    index = KNNIndex(buf)
+    index = KNNIndex(buf, engine=engine)
     gen = torch.Generator().manual_seed(99)
     buf.add(make_actions(kind, 1, d, gen))  # evicts the oldest
     q = make_actions(kind, b, d, gen)
@@ -195,7 +199,8 @@ def test_native_reproduces_l1_l2_bit_for_bit(metric):
                      reference(buf.actions, q, 25, metric))
 
 
-def test_large_k_and_threads():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_large_k_and_threads(engine):
     buf = filled_buffer("grid", 30_000, 4, seed=3)
     q = make_actions("grid", 40, 4, torch.Generator().manual_seed(4))
     ref = reference(buf.actions, q, 300)
@@ -203,7 +208,7 @@ def test_large_k_and_threads():
     try:
         for t in (1, 2):
             torch.set_num_threads(t)
-            assert_identical(KNNIndex(buf).search(q, 300), ref)
+            assert_identical(KNNIndex(buf, engine=engine).search(q, 300), ref)
     finally:
         torch.set_num_threads(threads)
 
@@ -217,7 +222,7 @@ def test_heavy_candidate_lists(kind, d, n, k, metric):
     the chunk is filtered again (several times per chunk) or, where no filter helps (L1 at
     d = 19), checked exhaustively."""
     buf = filled_buffer(kind, n, d, seed=1)
-    index = KNNIndex(buf, metric=metric)
+    index = KNNIndex(buf, metric=metric, engine="bitmap")
     gen = torch.Generator().manual_seed(2)
     q = torch.cat([make_actions(kind, 16, d, gen), torch.rand(8, d, generator=gen) * 3 - 1.5])
     index.search_stats(reset=True)
@@ -231,50 +236,93 @@ def test_safety_net_rescan_is_exact(metric):
     """The unpruned rescan (never needed in practice) is exact too: force it."""
     buf = filled_buffer("saturated", 9000, 5, seed=3)
     q = make_actions("saturated", 12, 5, torch.Generator().manual_seed(4))
-    index = KNNIndex(buf, metric=metric)
+    index = KNNIndex(buf, metric=metric, engine="bitmap")
     index._test_flags = 1
     index.search_stats(reset=True)
     assert_identical(index.search(q, 10), reference(buf.actions, q, 10, metric))
     assert index.search_stats()["fallbacks"] > 0
 
 
+@pytest.mark.parametrize("metric", retrieval.METRICS)
+def test_box_engine_follows_a_rolling_buffer_through_snapshots(metric):
+    """One insert per search, as in training: the tail fills, snapshots are retaken, and once
+    the buffer wraps, slots written since the last snapshot are overwritten again."""
+    gen = torch.Generator().manual_seed(7)
+    buf = ActionBuffer(700, 3)
+    buf.add(make_actions("clustered", 400, 3, gen))
+    index = KNNIndex(buf, metric=metric, engine="boxes")
+    snapshots = 0
+    for step in range(1500):
+        buf.add(make_actions("grid" if step % 3 else "clustered", 1, 3, gen))
+        tail = index._tail
+        if step % 25 == 0:
+            q = make_actions("clustered", 4, 3, gen)
+            assert_identical(index.search(q, 7), reference(buf.actions, q, 7, metric))
+            snapshots += index._tail < tail
+    assert snapshots > 0 and index._lib.kbox_tail(index._box) == index._tail
+
+
+def test_box_engine_prunes():
+    """On clustered data a query checks a small share of the buffer (boxes do their job)."""
+    buf = filled_buffer("clustered", 100_000, 6, seed=8)
+    index = KNNIndex(buf, engine="boxes")
+    q = make_actions("clustered", 32, 6, torch.Generator().manual_seed(9))
+    index.search_stats(reset=True)
+    assert_identical(index.search(q, 10), reference(buf.actions, q, 10))
+    stats = index.search_stats()
+    assert 10 <= stats["candidates"] / 32 < 0.02 * buf.size
+
+
+def test_engine_choice():
+    assert KNNIndex(filled_buffer("uniform", 50, 6)).engine == "boxes"
+    assert KNNIndex(filled_buffer("uniform", 50, 12)).engine == "boxes"
+    assert KNNIndex(filled_buffer("uniform", 50, 13)).engine == "bitmap"
+    assert KNNIndex(filled_buffer("uniform", 50, 6), backend="torch").engine is None
+    with pytest.raises(ValueError, match="unknown engine"):
+        KNNIndex(filled_buffer("uniform", 50, 2), engine="faiss")  # type: ignore[arg-type]
+
+
 # ---------------------------------------------------------------------------- tie rule
 
 
-def test_all_equal_buffer_returns_first_slots():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_all_equal_buffer_returns_first_slots(engine):
     buf = filled_buffer("constant", 5000, 3)
     for metric in retrieval.METRICS:
-        res = KNNIndex(buf, metric=metric).search(torch.full((4, 3), -0.5), 10)
+        res = KNNIndex(buf, metric=metric, engine=engine).search(torch.full((4, 3), -0.5), 10)
         assert res.slots.tolist() == [list(range(10))] * 4
         assert len(set(res.distances.flatten().tolist())) == 1
 
 
-def test_ties_follow_slot_order_after_wrapping():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_ties_follow_slot_order_after_wrapping(engine):
     """After the FIFO wraps, the newest actions sit in low slots: ties go to them."""
     buf = ActionBuffer(100, 2)
     buf.add(torch.zeros(150, 2))  # slots 0..49 hold the newest 50
-    index = KNNIndex(buf)
+    index = KNNIndex(buf, engine=engine)
     res = index.search(torch.zeros(1, 2), 5)
     assert res.slots.tolist() == [[0, 1, 2, 3, 4]] and res.distances.tolist() == [[0.0] * 5]
 
 
-def test_saturated_one_dimensional_atoms():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_saturated_one_dimensional_atoms(engine):
     """d = 1 with half the actions exactly at +-1: ties at the k-th are resolved by slot."""
     gen = torch.Generator().manual_seed(0)
     buf = ActionBuffer(50_000, 1)
     buf.add(make_actions("saturated", 50_000, 1, gen))
     q = torch.tensor([[1.0], [0.99999], [-1.0], [0.95], [2.0]])
-    assert_identical(KNNIndex(buf).search(q, 10), reference(buf.actions, q, 10))
+    assert_identical(KNNIndex(buf, engine=engine).search(q, 10), reference(buf.actions, q, 10))
 
 
 # --------------------------------------------------------------------------- FIFO upkeep
 
 
-def test_rolling_buffer_forgets_evicted_actions():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_rolling_buffer_forgets_evicted_actions(engine):
     buf = ActionBuffer(1000, 4)
     gen = torch.Generator().manual_seed(0)
     buf.add(make_actions("uniform", 1000, 4, gen))
-    index = KNNIndex(buf)
+    index = KNNIndex(buf, engine=engine)
     special = torch.full((1, 4), 0.123)
     buf.add(special)
     slot = (buf.ptr - 1) % buf.capacity
@@ -287,10 +335,11 @@ def test_rolling_buffer_forgets_evicted_actions():
     assert res.distances[0, 0].item() > 0.0  # the special action has been evicted
 
 
-def test_growing_buffer_with_rebuilds():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_growing_buffer_with_rebuilds(engine):
     """Built on an empty buffer, the index follows it through many inserts and rebuilds."""
     buf = ActionBuffer(20_000, 5)
-    index = KNNIndex(buf)
+    index = KNNIndex(buf, engine=engine)
     gen = torch.Generator().manual_seed(1)
     for m in (11, 1, 500, 3000, 7000, 1, 12_000, 30_000, 1):
         buf.add(make_actions("saturated", m, 5, gen))
@@ -298,16 +347,17 @@ def test_growing_buffer_with_rebuilds():
         assert_identical(index.search(q, 10), reference(buf.actions, q, 10))
 
 
-def test_rebuild_after_loading_a_checkpoint_gives_identical_results():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_rebuild_after_loading_a_checkpoint_gives_identical_results(engine):
     buf = filled_buffer("saturated", 8000, 6, capacity=6000, seed=2)
     q = make_actions("saturated", 16, 6, torch.Generator().manual_seed(3))
-    before = KNNIndex(buf).search(q, 10)
+    before = KNNIndex(buf, engine=engine).search(q, 10)
     other = filled_buffer("uniform", 6000, 6, seed=9)
-    index = KNNIndex(other)
+    index = KNNIndex(other, engine=engine)
     other.load_state_dict(buf.state_dict())
     index.rebuild()
     assert_identical(index.search(q, 10), before)
-    assert_identical(KNNIndex(other).search(q, 10), before)
+    assert_identical(KNNIndex(other, engine=engine).search(q, 10), before)
 
 
 def test_torch_backend_matches_native():
@@ -357,10 +407,11 @@ def test_refusals():
         KNNIndex(buf, device="cuda:0", backend="native")
 
 
-def test_non_finite_buffer_actions_are_refused():
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_non_finite_buffer_actions_are_refused(engine):
     buf = ActionBuffer(100, 2)
     buf.add(torch.rand(50, 2))
-    index = KNNIndex(buf)
+    index = KNNIndex(buf, engine=engine)
     buf.add(torch.tensor([[float("nan"), 0.0]]))
     with pytest.raises(ValueError, match="NaN or inf"):
         index.search(torch.zeros(1, 2), 3)

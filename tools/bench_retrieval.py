@@ -34,6 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ira import retrieval  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
 from ira.retrieval import KNNIndex  # noqa: E402
 
@@ -78,15 +79,25 @@ def _stats(times_s: list[float]) -> tuple[float, float, float]:
     return statistics.median(ms), p90, ms[0]
 
 
+def upkeep_inserts(index: KNNIndex) -> int:
+    """Inserts between two full rebuilds of a full buffer's index: one snapshot per tail for
+    the box engine, one rebuild per turnover for the bitmap engine."""
+    n = index.buffer.capacity
+    if index.engine == "boxes":
+        return min(retrieval._BOX_TAIL, max(retrieval._BOX_SUPER, n // 4))
+    return n
+
+
 def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: int = 10,
-              batch: int = 256, metric: str = "linf", seed: int = 0) -> dict:
+              batch: int = 256, metric: str = "linf", seed: int = 0,
+              engine: str = "auto") -> dict:
     """Times one configuration; returns a row (times in ms)."""
     gen = torch.Generator().manual_seed(seed * 1000003 + d * 1009 + n)
     patterns = torch.randint(0, 2, (N_PATTERNS, d), generator=gen).float() * 2 - 1
     buf = ActionBuffer(n, d)
     buf.add(sample_actions(dataset, n, d, gen, patterns))
     t0 = time.perf_counter()
-    index = KNNIndex(buf, metric=metric)  # type: ignore[arg-type]
+    index = KNNIndex(buf, metric=metric, engine=engine)  # type: ignore[arg-type]
     build_s = time.perf_counter() - t0
     query_sets = [sample_actions(dataset, batch, d, gen, patterns) for _ in range(8)]
     new_actions = sample_actions(dataset, repeats + 1, d, gen, patterns)
@@ -117,50 +128,59 @@ def bench_one(dataset: str, d: int, n: int, repeats: int, bf_repeats: int, k: in
     ours_med, ours_p90, ours_min = _stats(cycles)
     bf_med, bf_p90, bf_min = _stats(brute)
     per_query = {key: value / (repeats * batch) for key, value in work.items()}
+    # the rebuilds the timed cycles did not include, spread over the inserts between them
+    upkeep_ms = build_s * 1e3 / upkeep_inserts(index)
     return {
         "dataset": dataset, "d": d, "n": n, "k": k, "batch": batch, "metric": metric,
+        "engine": index.engine, "upkeep_amortised_ms": round(upkeep_ms, 4),
+        "ours_with_upkeep_ms": round(ours_med + upkeep_ms, 3),
+        "speedup_with_upkeep": round(bf_med / (ours_med + upkeep_ms), 1),
         "threads": torch.get_num_threads(), "repeats": repeats, "bf_repeats": bf_repeats,
         "ours_median_ms": round(ours_med, 3), "ours_p90_ms": round(ours_p90, 3),
         "ours_min_ms": round(ours_min, 3), "brute_median_ms": round(bf_med, 2),
         "brute_p90_ms": round(bf_p90, 2), "brute_min_ms": round(bf_min, 2),
         "speedup": round(bf_med / ours_med, 1), "exact": exact,
         "build_ms": round(build_s * 1e3, 1),
-        # a full rebuild happens once per `n` inserts when the buffer is full
-        "rebuild_amortised_us_per_insert": round(build_s * 1e6 / n, 3),
+        "rebuild_amortised_us_per_insert": round(upkeep_ms * 1e3, 3),
         "candidates_per_query": round(per_query["candidates"], 1),
-        "bitmap_passes_per_query": round(per_query["terms"], 1),
+        "bitmap_passes_per_query": round(per_query.get("terms", 0.0), 1),
+        "blocks_per_query": round(per_query.get("blocks", 0.0), 1),
         "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2),
     }
 
 
 def run(dims=(1, 2, 4, 6, 12, 21), sizes=(100_000, 200_000, 500_000), datasets=DATASETS,
         repeats: int = 50, bf_repeats: int = 3, k: int = 10, batch: int = 256,
-        metric: str = "linf", seed: int = 0, verbose: bool = True) -> list[dict]:
-    """Benchmarks every (dataset, d, n); returns one row per configuration. Brute force is
-    timed bf_repeats times (a third as often for n > 2e5)."""
+        metric: str = "linf", seed: int = 0, verbose: bool = True,
+        engines=("auto",)) -> list[dict]:
+    """Benchmarks every (dataset, d, n) with each engine; returns one row per configuration.
+    Brute force is timed bf_repeats times (a third as often for n > 2e5)."""
     rows = []
     for dataset in datasets:
         for d in dims:
             for n in sizes:
-                row = bench_one(dataset, d, n, repeats, bf_repeats, k, batch, metric, seed)
-                rows.append(row)
-                if verbose:
-                    print(format_row(row), flush=True)
+                for engine in engines:
+                    row = bench_one(dataset, d, n, repeats, bf_repeats, k, batch, metric,
+                                    seed, engine)
+                    rows.append(row)
+                    if verbose:
+                        print(format_row(row), flush=True)
     return rows
 
 
-HEADER = ("| metric | data set | d | n | ours median ms | ours p90 ms | ours min ms | "
-          "brute force median ms | brute min ms | speedup (medians) | exact | "
-          "candidates/query | load |")
-RULE = "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
+HEADER = ("| metric | data set | d | n | engine | ours median ms | ours p90 ms | ours min ms | "
+          "upkeep ms | brute force median ms | brute min ms | speedup (median + upkeep) | "
+          "exact | candidates/query | load |")
+RULE = "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|---:|"
 
 
 def format_row(row: dict) -> str:
     return (f"| {row['metric']} | {row['dataset']} | {row['d']} | {row['n']:,} | "
-            f"{row['ours_median_ms']:.2f} | "
+            f"{row['engine']} | {row['ours_median_ms']:.2f} | "
             f"{row['ours_p90_ms']:.2f} | {row['ours_min_ms']:.2f} | "
+            f"{row['upkeep_amortised_ms']:.3f} | "
             f"{row['brute_median_ms']:.0f} | {row['brute_min_ms']:.0f} | "
-            f"{row['speedup']:.0f}x | {'yes' if row['exact'] else 'NO'} | "
+            f"{row['speedup_with_upkeep']:.0f}x | {'yes' if row['exact'] else 'NO'} | "
             f"{row['candidates_per_query']:.0f} | {row['load_before']:.1f} |")
 
 
@@ -206,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                         "on --extra-dims x --extra-sizes only")
     parser.add_argument("--extra-dims", default="6,21")
     parser.add_argument("--extra-sizes", default="2e5")
+    parser.add_argument("--engines", default="auto", help="native engines, e.g. bitmap,boxes "
+                        "(auto: the one KNNIndex picks for d)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -216,11 +238,13 @@ def main(argv: list[str] | None = None) -> int:
     before = machine_info()
     print(HEADER + "\n" + RULE, flush=True)
     t0 = time.time()
+    engines = args.engines.split(",")
     rows = run(_ints(args.dims), _ints(args.sizes), args.datasets.split(","), args.repeats,
-               args.bf_repeats, args.k, args.batch, args.metric, args.seed)
+               args.bf_repeats, args.k, args.batch, args.metric, args.seed, engines=engines)
     for metric in filter(None, args.extra_metrics.split(",")):
         rows += run(_ints(args.extra_dims), _ints(args.extra_sizes), args.datasets.split(","),
-                    args.repeats, args.bf_repeats, args.k, args.batch, metric, args.seed)
+                    args.repeats, args.bf_repeats, args.k, args.batch, metric, args.seed,
+                    engines=engines)
     after = machine_info()
     report = {"command": command, "machine": before, "uptime_after": after.get("uptime"),
               "wall_s": round(time.time() - t0, 1), "rows": rows}
