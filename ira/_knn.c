@@ -908,7 +908,8 @@ int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const floa
 #define SB 16       /* blocks per superblock */
 #define SP (BL * SB)
 #define KB_MAX_DIM 64
-#define KB_SPLIT 8  /* more candidate superblocks than this: visit the nearer half first */
+#define KB_SPLIT 8  /* more candidate superblocks than this: visit them roughly by bound */
+#define KB_BUCKETS 16
 
 typedef struct {
     int32_t d;
@@ -1260,8 +1261,9 @@ static void kb_task(void *arg, int64_t task) {
     int64_t stats[ST_N] = {0};
     float *lb = (float *)malloc(sizeof(float) * (nvec > 0 ? nvec : 1));
     int32_t *next = (int32_t *)malloc(sizeof(int32_t) * (nvec > 0 ? nvec : 1));
-    if (!lb || !next) {
-        free(lb), free(next);
+    int32_t *order = (int32_t *)malloc(sizeof(int32_t) * (nvec > 0 ? nvec : 1));
+    if (!lb || !next || !order) {
+        free(lb), free(next), free(order);
         __atomic_store_n(&x->status, -1, __ATOMIC_RELAXED);
         return;
     }
@@ -1317,19 +1319,30 @@ static void kb_task(void *arg, int64_t task) {
             lbmin = keep && v < lbmin ? v : lbmin;
         }
 #endif
-        float mid = nc > KB_SPLIT ? lbmin + 0.5f * (lim - lbmin) : INFINITY;
-        for (int pass = 0; pass < 2; pass++) {
+        /* visit them by bound, roughly: a counting sort into KB_BUCKETS bins of the bound
+         * (the k-th shrinks fastest that way) */
+        if (nc > KB_SPLIT && lim < INFINITY && lim > lbmin) {
+            int cnt[KB_BUCKETS + 1] = {0};
+            float scale = (float)KB_BUCKETS / (lim - lbmin);
             for (int64_t i = 0; i < nc; i++) {
-                int64_t s = next[i];
-                if (pass == 0 ? !(lb[s] <= mid) : lb[s] < 0.0f) continue;
-                if (kb_may(&t, lb[s], b->smin[s])) kb_super(b, s, q, x->metric, &t, stats);
-                lb[s] = -1.0f;
+                int bk = (int)((lb[next[i]] - lbmin) * scale);
+                cnt[1 + (bk < KB_BUCKETS - 1 ? bk : KB_BUCKETS - 1)]++;
             }
-            if (mid == INFINITY) break;
+            for (int u = 0; u < KB_BUCKETS; u++) cnt[u + 1] += cnt[u];
+            for (int64_t i = 0; i < nc; i++) {
+                int bk = (int)((lb[next[i]] - lbmin) * scale);
+                order[cnt[bk < KB_BUCKETS - 1 ? bk : KB_BUCKETS - 1]++] = next[i];
+            }
+        } else {
+            memcpy(order, next, sizeof(int32_t) * (size_t)nc);
+        }
+        for (int64_t i = 0; i < nc; i++) {
+            int64_t s = order[i];
+            if (kb_may(&t, lb[s], b->smin[s])) kb_super(b, s, q, x->metric, &t, stats);
         }
         if (t.count < x->k) __atomic_store_n(&x->status, -2, __ATOMIC_RELAXED);
     }
-    free(lb), free(next);
+    free(lb), free(next), free(order);
     if (x->stats)
         for (int i = 0; i < ST_N; i++) __atomic_fetch_add(&x->stats[i], stats[i], __ATOMIC_RELAXED);
 }
