@@ -8,9 +8,10 @@ rebuilds the exact k-NN index over its explored actions and times, interleaved o
 - the k-NN search of pi(s) for 256 replay states (what an update does), with one action
   added to the buffer per search (index upkeep included), with the engine the run uses
   (KNNIndex's choice for its d) and with each native engine forced (bitmap, boxes), vs
-  `torch.cdist(p=inf)` + topk;
-- a whole IRA update on the run's replay buffer, vs the same update on tools/bench.py's
-  synthetic data (random replay, n = 2e5 independently saturated actions).
+  `torch.cdist(p=inf)` + topk; and both engines on the synthetic set's queries;
+- a whole IRA update on the run's replay buffer, vs the same update (same update backend
+  as the run) on tools/bench.py's synthetic data (random replay, n = 2e5 independently
+  saturated actions).
 Also prints how far the real queries are from their neighbours, and the index's work
 counters per query (how many exact distance checks the search needed).
 """
@@ -63,7 +64,8 @@ def main() -> None:
     torch.set_num_threads(1)
     config, agent, replay, buf, index, step = load_run(a.workdir)
     k = config.ira.k
-    synth, s_replay, s_buf, s_stream = bench.build("ira", replay.obs.shape[1], buf.act_dim)
+    kind = "ira_native" if config.agent.backend == "native" else "ira"  # the run's backend
+    synth, s_replay, s_buf, s_stream = bench.build(kind, replay.obs.shape[1], buf.act_dim)
     # Actions to add, one per search: the run's own, replayed (keeps the buffer realistic).
     stream = buf.actions[torch.randperm(buf.size, generator=torch.Generator().manual_seed(0))]
 
@@ -72,8 +74,12 @@ def main() -> None:
         return index.search(queries, k)
 
     engines = {e: KNNIndex(buf, metric=index.metric, engine=e) for e in ("bitmap", "boxes")}
+    # tools/bench.py's synthetic IRA case: an untrained actor's pi(s) on saturated actions
+    s_engines = {e: KNNIndex(s_buf, engine=e) for e in ("bitmap", "boxes")}
+    s_queries = [synth.actor(s_replay.sample(B).obs).detach() for _ in range(a.rounds)]
     times = {"search, real": [], "search, real, bitmap engine": [],
-             "search, real, box engine": [], "cdist, real": [], "update, real": [],
+             "search, real, box engine": [], "search, synthetic, bitmap engine": [],
+             "search, synthetic, box engine": [], "cdist, real": [], "update, real": [],
              "update, synthetic": []}
     queries = [agent.actor(replay.sample(B).obs).detach() for _ in range(a.rounds)]
     index.search_stats(reset=True)
@@ -88,6 +94,12 @@ def main() -> None:
                 other_res = other.search(q, k)
             times[f"search, real, {name} engine"].append((time.perf_counter() - t) / 10)
             assert torch.equal(other_res.slots, index.search(q, k).slots), name
+        for name, other in zip(("bitmap", "box"), s_engines.values()):
+            t = time.perf_counter()
+            for i in range(10):
+                s_buf.add(s_stream[(counter + i) % s_stream.shape[0]])
+                other_res = other.search(s_queries[r % a.rounds], k)
+            times[f"search, synthetic, {name} engine"].append((time.perf_counter() - t) / 10)
         t = time.perf_counter()
         for _ in range(10):
             res = real_search(counter, q)
@@ -118,6 +130,10 @@ def main() -> None:
     med = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     for name, ms in med.items():
         print(f"{name:20} {ms:8.2f} ms")
+    ratio = {kind: med[f"search, {kind}, box engine"] / med[f"search, {kind}, bitmap engine"]
+             for kind in ("real", "synthetic")}
+    print(f"box / bitmap engine search time: real {ratio['real']:.2f}, "
+          f"synthetic {ratio['synthetic']:.2f}")
     print(f"search speed-up over cdist: {med['cdist, real'] / med['search, real']:.0f}x; "
           f"real / synthetic update time: {med['update, real'] / med['update, synthetic']:.2f}")
 

@@ -48,9 +48,10 @@ holds nothing that could enter the list. Upkeep: inserts since the snapshot go t
 up to 4096 points (a quarter of the buffer while it is small) in blocks of their own, in
 time order, whose boxes grow with each point; the old entry of an overwritten slot is
 switched off in its block's lane mask (boxes never shrink, so they stay supersets). A full
-tail triggers a new snapshot (~30-70 ms at n = 2e5, i.e. ~10-20 us per insert amortised).
-Trained policies' actions sit in tight clusters, which boxes fit well: on the study's runs
-the box engine checks ~350 points per query and searches 4-5x faster than the bitmaps.
+tail triggers a new snapshot (0.06-0.3 s at n = 2e5 depending on d and the data, i.e.
+15-70 us per insert amortised). Trained policies' actions sit in tight clusters, which
+boxes fit well: on the study's runs the box engine checks ~800 points per query and
+searches 5x faster than the bitmaps (bench/real_data.py).
 
 Bitmaps (d > 12). Index: per dimension j up to `nbmax` sorted boundaries beta_j0 < beta_j1
 < ... (quantiles of a sample of the buffer; a value holding a large share of the points,

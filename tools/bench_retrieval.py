@@ -260,7 +260,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{before['threads']} threads.\n\n"
             f"Load: before `{before.get('uptime')}`; after `{after.get('uptime')}`.\n\n"
             "Times per batch; ours = one [add an action (evicting the oldest), search] "
-            "cycle, so index upkeep is included.\n\n" + format_table(rows) + "\n")
+            "cycle, so the incremental index upkeep is included; upkeep = the full rebuilds "
+            "those cycles did not include (the box engine's snapshot every 4096 inserts, the "
+            "bitmap engine's rebuild once per buffer turnover), per insert; speedup = brute "
+            "force median / (ours median + upkeep).\n\n" + format_table(rows) + "\n")
     return 0
 
 
