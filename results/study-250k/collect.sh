@@ -11,7 +11,7 @@ for d in runs/study/*/*/seed*; do
   done
   # Q vs MC return over the recorded episodes' steps with a nearly complete MC return, for
   # runs started before evals.jsonl carried eval/head_* (read by report.py's value_columns)
-  if [ -d "$d/mcap" ]; then
+  if compgen -G "$d/mcap/eval-*.mcap" > /dev/null; then  # (none yet in a run just started)
     .venv/bin/python tools/replay_mcap.py values "$d" --jsonl "$out/runs/$rel/values.jsonl" \
       > /dev/null
   fi
