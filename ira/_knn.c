@@ -1252,6 +1252,14 @@ static inline void kb_super(const kbox *b, int64_t s, const float *q, int metric
     }
 }
 
+/* The bin of bound v in [lbmin, lbmin + KB_BUCKETS / scale], always within 0..KB_BUCKETS-1
+ * (also if scale overflowed to inf and the product is NaN). */
+static inline int kb_bin(float v, float lbmin, float scale) {
+    float f = (v - lbmin) * scale;
+    if (!(f >= 0.0f)) return 0;
+    return f < (float)(KB_BUCKETS - 1) ? (int)f : KB_BUCKETS - 1;
+}
+
 static void kb_task(void *arg, int64_t task) {
     kb_ctx *x = (kb_ctx *)arg;
     const kbox *b = x->b;
@@ -1282,7 +1290,7 @@ static void kb_task(void *arg, int64_t task) {
 #endif
         }
         /* the nearest superblock first (a first k-th), then the others whose bound does
-         * not exceed it: the nearer half of those first, then the rest, in order */
+         * not exceed it, roughly nearest first (below) */
         int64_t best = 0, nc = 0;
 #if defined(__AVX512F__)
         __m512 vm = _mm512_set1_ps(INFINITY);
@@ -1324,15 +1332,9 @@ static void kb_task(void *arg, int64_t task) {
         if (nc > KB_SPLIT && lim < INFINITY && lim > lbmin) {
             int cnt[KB_BUCKETS + 1] = {0};
             float scale = (float)KB_BUCKETS / (lim - lbmin);
-            for (int64_t i = 0; i < nc; i++) {
-                int bk = (int)((lb[next[i]] - lbmin) * scale);
-                cnt[1 + (bk < KB_BUCKETS - 1 ? bk : KB_BUCKETS - 1)]++;
-            }
+            for (int64_t i = 0; i < nc; i++) cnt[1 + kb_bin(lb[next[i]], lbmin, scale)]++;
             for (int u = 0; u < KB_BUCKETS; u++) cnt[u + 1] += cnt[u];
-            for (int64_t i = 0; i < nc; i++) {
-                int bk = (int)((lb[next[i]] - lbmin) * scale);
-                order[cnt[bk < KB_BUCKETS - 1 ? bk : KB_BUCKETS - 1]++] = next[i];
-            }
+            for (int64_t i = 0; i < nc; i++) order[cnt[kb_bin(lb[next[i]], lbmin, scale)]++] = next[i];
         } else {
             memcpy(order, next, sizeof(int32_t) * (size_t)nc);
         }

@@ -273,6 +273,16 @@ def test_box_engine_prunes():
     assert 10 <= stats["candidates"] / 32 < 0.02 * buf.size
 
 
+@pytest.mark.parametrize("engine", ["bitmap", "boxes"])
+def test_tiny_and_subnormal_distances(engine):
+    """Actions a few ulps apart near 0 (subnormal differences): exact all the same."""
+    gen = torch.Generator().manual_seed(10)
+    buf = ActionBuffer(6000, 3)
+    buf.add((torch.rand(6000, 3, generator=gen) - 0.5) * 1e-37)
+    q = torch.cat([(torch.rand(8, 3, generator=gen) - 0.5) * 1e-37, torch.zeros(1, 3)])
+    assert_identical(KNNIndex(buf, engine=engine).search(q, 10), reference(buf.actions, q, 10))
+
+
 def test_engine_choice():
     assert KNNIndex(filled_buffer("uniform", 50, 6)).engine == "boxes"
     assert KNNIndex(filled_buffer("uniform", 50, 12)).engine == "boxes"
