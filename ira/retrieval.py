@@ -413,9 +413,13 @@ class KNNIndex:
                                        new)
             self._seen = buf.count
             if bad:
-                self._built_count = -1
-                raise ValueError("the action buffer holds NaN or inf actions: check what is "
-                                 "added to it")
+                self._refuse_nonfinite()
+
+    def _refuse_nonfinite(self) -> None:
+        """The native index saw NaN/inf actions: it must be rebuilt before the next search."""
+        self._built_count = -1
+        raise ValueError("the action buffer holds NaN or inf actions: check what is added "
+                         "to it")
 
     def _sync_boxes(self, new: int) -> None:
         """Box engine: new actions join the tail; a fresh snapshot when the tail is full (or
@@ -432,12 +436,10 @@ class KNNIndex:
             if bad < 0:  # the tail is full after all: snapshot
                 self._build_boxes()
             elif bad:
-                self._built_count = -1
-                raise ValueError("the action buffer holds NaN or inf actions: check what is "
-                                 "added to it")
+                self._refuse_nonfinite()
 
     def _build_boxes(self) -> None:
-        """Box engine: a snapshot of the whole buffer in k-d order (~30-70 ms at n = 2e5)."""
+        """Box engine: a snapshot of the whole buffer in k-d order (0.06-0.3 s at n = 2e5)."""
         buf = self.buffer
         if self._box is None:
             box = self._lib.kbox_new(buf.capacity, self.d, _BOX_TAIL)
@@ -450,9 +452,7 @@ class KNNIndex:
         self._built_size = buf.size
         self._tail = 0
         if bad:
-            self._built_count = -1
-            raise ValueError("the action buffer holds NaN or inf actions: check what is added "
-                             "to it")
+            self._refuse_nonfinite()
 
     def _build_native(self) -> None:
         """Chooses the boundaries from a sample of the buffer and encodes every slot."""
@@ -499,9 +499,7 @@ class KNNIndex:
         self._built_size = n
         self._seen = buf.count
         if bad:
-            self._built_count = -1
-            raise ValueError("the action buffer holds NaN or inf actions: check what is added "
-                             "to it")
+            self._refuse_nonfinite()
 
     def search_stats(self, reset: bool = False) -> dict[str, int]:
         """Work counters of the native searches since the stats were last reset.
