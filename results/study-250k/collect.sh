@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Copies the small files of every run under runs/study into results/study-250k/runs and
-# rebuilds the reports (run from the repository root). Checkpoints and recordings stay in runs/.
+# Copies the small files of every run under runs/study (and the ablations under runs/ablation)
+# into results/study-250k/runs and rebuilds the reports (run from the repository root).
+# Checkpoints and recordings stay in runs/.
 set -euo pipefail
 out=results/study-250k
-for d in runs/study/*/*/seed*; do
-  rel=${d#runs/study/}
+for d in runs/study/*/*/seed* runs/ablation/*/*/seed*; do
+  [ -d "$d" ] || continue
+  rel=${d#runs/*/}
   mkdir -p "$out/runs/$rel"
   for f in config.json evals.jsonl meta.json summary.json metrics.jsonl stdout.log; do
     if [ -f "$d/$f" ]; then cp "$d/$f" "$out/runs/$rel/$f"; fi
