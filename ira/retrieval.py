@@ -122,7 +122,7 @@ import ctypes
 import dataclasses
 import weakref
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NoReturn
 
 import torch
 
@@ -415,7 +415,7 @@ class KNNIndex:
             if bad:
                 self._refuse_nonfinite()
 
-    def _refuse_nonfinite(self) -> None:
+    def _refuse_nonfinite(self) -> NoReturn:
         """The native index saw NaN/inf actions: it must be rebuilt before the next search."""
         self._built_count = -1
         raise ValueError("the action buffer holds NaN or inf actions: check what is added "
