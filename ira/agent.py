@@ -307,7 +307,8 @@ class Agent:
             if update_actor:  # the critic is the one the actor step used (it came first)
                 pi = self._native.pi.clone()
                 m.update(self._gag_metrics(batch.obs, pi, self._native.a_opt,
-                                           self._dq_da(batch.obs, pi), mu, 1.0, target_q))
+                                           self._dq_da(batch.obs, pi), v[nu.M_GAGW],
+                                           v[nu.M_QW], target_q))
         return m
 
     # ------------------------------------------------------------------ state

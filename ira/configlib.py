@@ -236,10 +236,8 @@ def validate(config: config_dict.ConfigDict) -> None:
                           f"{config.algorithm}: set --config.agent.backend=torch")
     if config.agent.backend == "native":
         infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
-        scaled = spec.anchor != "none" and config.ira.gag_scale != "none"
-        if spec.peer or infonce or scaled:
-            what = ("peer" if spec.peer else "ira.representation=infonce" if infonce
-                    else f"ira.gag_scale={config.ira.gag_scale}")
+        if spec.peer or infonce:
+            what = "peer" if spec.peer else "ira.representation=infonce"
             raise ConfigError(f"agent.backend=native does not implement {what}: set "
                               "--config.agent.backend=torch")
     if config.agent.precision == "bf16":

@@ -40,9 +40,10 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 2  # must match UPD_ABI in _update.c
+_ABI = 3  # must match UPD_ABI in _update.c
 _MAXL = 8
-M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG = range(8)  # metrics vector slots
+# metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms
+M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW = range(10)
 # The parts of an update (PART_* in _update.c) that NativeUpdate(fp32_parts=...) can keep in
 # fp32 in bf16 precision, and the default: the actor step's forward path, pi(s) and
 # Q1(s, pi(s)), which the policy gradient dQ1/da (a small difference of large terms) is
@@ -90,7 +91,7 @@ class _Call(ctypes.Structure):
         ("beta1", _F32), ("beta2", _F32), ("eps", _F32),
         ("c_step", _F32), ("c_bias2_sqrt", _F32), ("a_step", _F32), ("a_bias2_sqrt", _F32),
         ("guided", _I32), ("k", _I32), ("rank", _I32), ("rde", _I32),
-        ("alpha", _F32), ("mu", _F32), ("gag_mean", _I32),
+        ("alpha", _F32), ("mu", _F32), ("gag_mean", _I32), ("gag_scale", _I32),
         ("neighbours", _P), ("target_q", _P), ("opt", ctypes.c_void_p),
         ("sub", ctypes.c_void_p), ("a_opt", _P), ("metrics", _P), ("td_target", _P),
     ]
@@ -208,7 +209,7 @@ class NativeUpdate:
         k = agent.k if agent.uses_retrieval else 0
         self.actor_grad = torch.zeros_like(agent.actor_flat)
         self.critic_grad = torch.zeros_like(agent.critic_flat)
-        self.metrics = torch.zeros(8)
+        self.metrics = torch.zeros(10)
         self.pi = torch.zeros(b, act_dim)
         self.target_q = torch.zeros(b, max(k, 1))
         self.opt = torch.zeros(b, dtype=torch.int64)
@@ -278,6 +279,7 @@ class NativeUpdate:
         call.k, call.rank = max(k, 1), int(net.max_k > 0)
         call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(agent.representation, 0)
         call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
+        call.gag_scale = {"none": 0, "q": 1, "grad": 2}[agent.gag_scale]
         call.target_q, call.a_opt = _ptr(self.target_q), _ptr(self.a_opt)
         call.opt, call.sub = self.opt.data_ptr(), self.sub.data_ptr()
         call.metrics, call.td_target = _ptr(self.metrics), _ptr(self.td_target)
@@ -351,7 +353,7 @@ class NativeUpdate:
         """One update on `batch` (see Agent.update); noise [B, A] standard normal draws;
         `neighbours` [B, K, A] of `policy(batch.obs)` for a guided update.
 
-        Returns the metrics vector [8] (slots M_*), overwritten by the next call, as are
+        Returns the metrics vector [10] (slots M_*), overwritten by the next call, as are
         `td_target` [B] (Eq. 10's y) and, after a guided update, the ranking's `target_q`,
         `opt`, `sub` and `a_opt`.
         """

@@ -74,6 +74,9 @@ def record_gradients(agent):
     ("ira", (32, 32), None, {"representation": "none"}),  # IRA w/o RDE
     ("ira_ddpg", (32, 32), None, None),
     ("nntd3", (32, 32), 1, None),  # anchor = the nearest action, no ranking
+    ("ira", (32, 32), None, {"gag_scale": "q"}),  # the scale-free GAGs (issue 16)
+    ("ira", (32, 32), None, {"gag_scale": "grad"}),
+    ("ira", (32, 32), None, {"gag_scale": "grad", "gag_reduction": "mean"}),
 ])
 def test_each_gradient_matches_autograd(algorithm, hidden, delay, ira):
     extra = {} if delay is None else {"policy_delay": delay}
@@ -144,7 +147,9 @@ def test_native_is_refused_where_it_does_not_apply(algorithm, ira):
 
 
 @pytest.mark.parametrize("ira", [{}, {"warmup_updates": 5, "mu_schedule": "linear",
-                                      "buffer_fill": "minibatch"}])
+                                      "buffer_fill": "minibatch"},
+                                 {"gag_scale": "q", "warmup_updates": 3},
+                                 {"gag_scale": "grad"}])
 def test_ira_updates_track_the_torch_backend(ira):
     ref, nat = pair(algorithm="ira", ira=ira)
     for i, b in enumerate(batches(12, 64, seed=4)):
