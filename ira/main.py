@@ -262,8 +262,10 @@ def _main(trainer_box: list) -> None:
                         f"{config.env.task}, seed {seed}, {device}, into {workdir}")
         summary = trainer.run()
         write_json(os.path.join(workdir, "summary.json"), summary)
+        score = summary["score"]
         logger.text(trainer.clock(), f"done: score (mean of the last "
-                    f"{config.score_last_evals} evaluations) {summary['score']}")
+                    f"{config.score_last_evals} evaluations) "
+                    f"{'none' if score is None else f'{score:.1f}'}; the run is in {workdir}")
         logger.close()
     except (UsageError, configlib.ConfigError, ckpt.CheckpointError,
             RenderingUnavailableError, BufferTooLargeError, NativeBuildError) as e:

@@ -5,4 +5,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+# One thread per process, the tests' subprocesses included: the suite runs two workers on
+# two cores (pytest-xdist), and a second torch thread beside a busy core makes small products
+# many times slower (bench/threads.md).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+
 import ira  # noqa: E402,F401  (sets MUJOCO_GL before anything imports dm_control)
+
+torch.set_num_threads(1)
