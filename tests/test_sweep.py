@@ -313,3 +313,35 @@ def test_slurm_array_requeues_a_preempted_run(tmp_path, reference):
     assert "Calling checkpoint method" in logs and "Requeued job" in logs
     # the run was stopped with SIGTERM by the task (not killed by SIGUSR2 or SIGKILL)
     assert stopped(a) == "SIGUSR2 from Slurm (time limit near, or preemption): requeued"
+
+
+def test_a_run_another_sweep_took_after_the_plan_is_skipped(tmp_path, capsys):
+    """Each run is checked again just before it starts: one that a second sweep of the same
+    grid locked meanwhile (or finished) is skipped, so a second sweep command adds a worker
+    instead of starting the same runs twice."""
+    sys.path.insert(0, ROOT)
+    from tools import sweep as sw
+
+    a = sw.parse_args([f"--root={tmp_path}", *GRID, "--parallel=1"])
+    jobs = sw.make_jobs(a.root, ["cartpole_balance"], ["td3"], [0, 1], {"td3": NUM_STEPS},
+                        {"": []}, [])
+    assert [j.name for j in jobs] == NAMES
+    marker = "import sys; open(sys.argv[1], 'w').close()"
+    cmds = [sw.backends.Command(j.name, [sys.executable, "-c", marker,
+                                         os.path.join(j.workdir, "ran")], {}, j.workdir, ROOT)
+            for j in jobs]
+    taken = tmp_path / NAMES[0]
+    taken.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
+                               f"f = open({str(taken / '.lock')!r}, 'w')\n"
+                               "fcntl.flock(f, fcntl.LOCK_EX); print(1, flush=True)\n"
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "1\n"
+        codes = sw.make_backend(a, jobs).run(cmds)
+    finally:
+        holder.kill()
+    assert codes == [0, 0]
+    assert not (taken / "ran").exists()
+    assert (tmp_path / NAMES[1] / "ran").exists()
+    assert f"skipped {NAMES[0]} (running elsewhere)" in capsys.readouterr().out

@@ -14,10 +14,12 @@ with one thread (OMP_NUM_THREADS=1, --threads=1) and its output in `stdout.log` 
 whose summary.json shows the full budget is skipped, one whose workdir is locked by a live
 process is left alone, and an interrupted one resumes from its checkpoint (the binary does
 that itself), so re-running the same sweep command, with any backend, continues where it
-stopped. `--variant name:key=value,...` adds config overrides under a name (e.g.
-`--variant k5:ira.k=5`). The same command with `--status` prints where each run of the grid
-stands (last evaluation, speed since the one before it, estimated time left) and starts
-nothing. Ctrl-C stops every run with SIGTERM (each writes its checkpoint) and exits 130.
+stopped. The local backend checks each run again just before starting it, so the same
+command in a second terminal adds a worker to the grid. `--variant name:key=value,...` adds
+config overrides under a name (e.g. `--variant k5:ira.k=5`). The same command with
+`--status` prints where each run of the grid stands (last evaluation, speed since the one
+before it, estimated time left) and starts nothing. Ctrl-C stops every run with SIGTERM
+(each writes its checkpoint) and exits 130.
 
 Backends (`tools/sweep_backends.py`): `local` runs N subprocesses at once; `ray` one Ray task
 per run, retried with a resume when its process or worker dies; `slurm` submitit job arrays,
@@ -103,10 +105,16 @@ def command(job: Job, threads: int, nice: int) -> backends.Command:
 
 
 class LocalBackend:
-    """Runs up to `parallel` commands at once as subprocesses of this process."""
+    """Runs up to `parallel` commands at once as subprocesses of this process.
 
-    def __init__(self, parallel: int):
+    `skip(cmd)` is asked again just before each start (a reason, or None to run it): a run
+    that another sweep of the same grid has started or finished meanwhile is skipped, so a
+    second sweep command on the same grid adds workers instead of racing the first.
+    """
+
+    def __init__(self, parallel: int, skip=None):
         self.parallel = parallel
+        self.skip = skip or (lambda cmd: None)
 
     def run(self, cmds: list[backends.Command]) -> list[int]:
         pending, running, codes = list(cmds), {}, {}
@@ -114,6 +122,10 @@ class LocalBackend:
             while pending or running:
                 while pending and len(running) < self.parallel:
                     cmd = pending.pop(0)
+                    if (why := self.skip(cmd)) is not None:
+                        codes[cmd.name] = 0
+                        print(f"skipped {cmd.name} ({why})", flush=True)
+                        continue
                     running[cmd.name] = (backends.start(cmd), time.time())
                     print(f"started {cmd.name}", flush=True)
                 time.sleep(backends.POLL_S)
@@ -292,9 +304,18 @@ def describe(a: argparse.Namespace) -> str:
             f"{a.threads} CPU, requeued up to {a.slurm_timeouts} times at the time limit")
 
 
-def make_backend(a: argparse.Namespace):
+def make_backend(a: argparse.Namespace, jobs: list[Job] = ()):
     if a.backend == "local":
-        return LocalBackend(a.parallel)
+        by_name = {j.name: j for j in jobs}
+
+        def skip(cmd: backends.Command) -> str | None:
+            job = by_name.get(cmd.name)
+            if job is None:
+                return None
+            return ("finished meanwhile" if job.finished() else
+                    "running elsewhere" if job.running() else None)
+
+        return LocalBackend(a.parallel, skip)
     import importlib
 
     module = {"ray": "ray", "slurm": "submitit"}[a.backend]
@@ -351,7 +372,7 @@ def main(argv=None) -> None:
         return
     if not cmds:
         return
-    backend = make_backend(a)
+    backend = make_backend(a, todo)
     print(describe(a), flush=True)
     signal.signal(signal.SIGTERM, _terminated)  # stop the runs as Ctrl-C does
     try:
