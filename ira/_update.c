@@ -1,4 +1,5 @@
-/* The learner's update (agent.py) as native calls, for the CPU: TD3 / DDPG, and IRA's terms.
+/* The learner's update (agent.py) as native calls, for the CPU: TD3 / DDPG, and IRA's terms;
+ * SAC's (sac.py) in upd_sac_update, from the same pieces (at the end of this file).
  *
  * The same arithmetic as `Agent.update` with the torch backend: target policy smoothing
  * and the clipped double-Q target (Eq. 10's y), the critics' squared TD error, the
@@ -39,7 +40,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define UPD_ABI 3
+#define UPD_ABI 4
 #define MAXL 8
 
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
@@ -82,6 +83,11 @@ typedef struct {
      * write the twins that later parts read) */
     int32_t fp32_parts;
     int32_t rank_plain;  /* bf16: 1 ranks without the delta split (for measurements only) */
+    /* SAC (upd_sac_update): the actor is a squashed Gaussian, its last layer linear with
+     * 2A outputs (mean, log_std), log_std clamped to [log_std_min, log_std_max]; the
+     * target-actor pointers alias the actor's (SAC has no target actor) */
+    int32_t gaussian;
+    float log_std_min, log_std_max;
 } upd_net;
 
 enum {
@@ -117,10 +123,17 @@ typedef struct {  /* one update */
     float *a_opt;                     /* out [B, A] (guided) */
     float *metrics;                   /* out [10]: see M_* */
     float *td_target;                 /* out [B] (optional): y of Eq. 10 */
+    /* SAC (upd_sac_update): noise [B, A] above is the critic step's draws for a' ~ pi(.|s') */
+    const float *actor_noise;         /* [B, A]: the actor step's draws (update_actor) */
+    float *log_alpha, *alpha_m, *alpha_v;  /* the temperature log(alpha) [1] and its Adam */
+    float t_step, t_bias2_sqrt;       /* its Adam scalars, at its own t */
+    float target_entropy;             /* H_target of Eq. 18 */
 } upd_call;
 
-/* M_QW, M_GAGW: the weights the actor step gave its Q term and its GAG term */
-enum { M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW };
+/* M_QW, M_GAGW: the weights the actor step gave its Q term and its GAG term; M_ALPHA,
+ * M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss, -mean log pi */
+enum { M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW, M_ALPHA,
+       M_TEMPERATURE, M_ENTROPY, M_COUNT };
 
 int upd_abi_version(void) { return UPD_ABI; }
 int upd_max_layers(void) { return MAXL; }
@@ -258,6 +271,8 @@ typedef struct {
     float *x_next, *x, *cact, *tact, *aact, *g0, *g1, *y, *dq, *dpi, *xr, *ract, *phi_sub, *dphi;
     float *obs, *next_obs, *nbr;  /* bf16: the caller's inputs copied in, to have twins */
     float *rref, *rdelta;         /* bf16 ranking: reference rows; the deltas (as bf16) */
+    float *u, *act, *z, *logp, *da;  /* SAC: pre-tanh u, tanh(u), z [B, A]; log pi [B]; [B, A] */
+    int32_t *argmin;                 /* SAC: the member of min_i Q_i(s, a) per state [B] */
 } work;
 
 /* Carves the scratch buffer (base NULL: only the size). Critic passes run over up to 2B
@@ -271,7 +286,8 @@ static int64_t carve(const upd_net *n, float *base, work *wk) {
     const int64_t ac = sum_widths(n->csz, L), aa = sum_widths(n->asz, L), w = max_width(n);
     const int64_t in = n->bf16 ? B * O : 0, nb = n->bf16 ? B * (n->max_k > 1 ? n->max_k : 1) * A : 0;
     const int64_t rb = n->bf16 && n->max_k ? 1 : 0;
-    const int64_t sizes[19] = {
+    const int64_t g = n->gaussian ? 1 : 0, Ag = A / 2;  /* SAC: the head is [mean, log_std] */
+    const int64_t sizes[25] = {
         B * I, 2 * B * I,           /* target critics' input; online critics' input */
         E * 2 * B * ac,             /* online critics' activations, every member */
         B * aa, B * aa,             /* target actor's, online actor's activations */
@@ -281,16 +297,20 @@ static int64_t carve(const upd_net *n, float *base, work *wk) {
         E * B * H, B * H,           /* target features at a_sub; d RDE / d phi */
         in, in, nb,                 /* bf16 only: s, s', the neighbours */
         rb * 2 * B * w, rb * (R * w + 1) / 2,  /* bf16 ranking: [ns, in + out]; R x w bf16 */
+        g * B * Ag, g * B * Ag, g * B * Ag, g * B, g * B * Ag, g * B,  /* SAC only */
     };
-    float **slots[19] = {&wk->x_next, &wk->x, &wk->cact, &wk->tact, &wk->aact, &wk->g0,
+    float *argmin;
+    float **slots[25] = {&wk->x_next, &wk->x, &wk->cact, &wk->tact, &wk->aact, &wk->g0,
                          &wk->g1, &wk->y, &wk->dq, &wk->dpi, &wk->xr, &wk->ract,
                          &wk->phi_sub, &wk->dphi, &wk->obs, &wk->next_obs, &wk->nbr,
-                         &wk->rref, &wk->rdelta};
+                         &wk->rref, &wk->rdelta, &wk->u, &wk->act, &wk->z, &wk->logp,
+                         &wk->da, &argmin};
     int64_t off = 0;
-    for (int i = 0; i < 19; i++) {
+    for (int i = 0; i < 25; i++) {
         *slots[i] = base ? base + off : NULL;
         off += (sizes[i] + 15) & ~(int64_t)15;  /* 64-byte aligned pieces (32 for the twin) */
     }
+    wk->argmin = (int32_t *)argmin;
     return off;
 }
 
@@ -319,7 +339,8 @@ static void relu_mask(float *d, const float *x, int64_t count, bf16 *dh) {
     }
 }
 
-/* x [B, obs] -> every layer's output into acts (ReLU hidden layers, tanh last). */
+/* x [B, obs] -> every layer's output into acts (ReLU hidden layers, tanh last; SAC's
+ * Gaussian head: linear last). */
 static void actor_forward(const upd_net *n, float *const *W, float *const *bias,
                           const float *x, float *acts) {
     const int B = n->batch, L = n->layers;
@@ -329,6 +350,9 @@ static void actor_forward(const upd_net *n, float *const *W, float *const *bias,
         (l == 0 ? mm32 : mm)(n, 0, 1, B, out, in, x, in, W[l], in, y, out);
         if (l < L - 1) {
             bias_relu(y, bias[l], B, out, twin(n, y));
+        } else if (n->gaussian) {
+            for (int r = 0; r < B; r++)
+                for (int j = 0; j < out; j++) y[r * out + j] += bias[l][j];
         } else {
             for (int r = 0; r < B; r++)
                 for (int j = 0; j < out; j++)
@@ -402,14 +426,15 @@ static void critic_backward(const upd_net *n, float *const *W, int e, const floa
     }
 }
 
-/* Backward through the actor from d loss / d pi [B, act] (overwritten). */
+/* Backward through the actor from d loss / d pi [B, act] (overwritten; SAC: d loss / d
+ * the Gaussian head's output [B, 2 act]). */
 static void actor_backward(const upd_net *n, const float *obs, float *acts, float *dpi,
                            float *g0, float *g1) {
     const int B = n->batch, L = n->layers, A = n->asz[L];
     const float *pi = layer_out(n->asz, B, acts, L - 1);
     bf16 *dh = twin(n, dpi);
     for (int i = 0; i < B * A; i++) {
-        dpi[i] *= 1.0f - pi[i] * pi[i];  /* tanh' */
+        if (!n->gaussian) dpi[i] *= 1.0f - pi[i] * pi[i];  /* tanh' */
         if (dh) dh[i] = to_bf16(dpi[i]);
     }
     const float *dy = dpi;
@@ -477,9 +502,10 @@ static int ready(const upd_net *n) {
 }
 
 /* pi(s) for the batch into pi_out [B, A]; keeps the actor's activations for upd_update's
- * actor step (a guided update calls this first: its retrieval needs pi(s)). */
+ * actor step (a guided update calls this first: its retrieval needs pi(s)). -3 for SAC. */
 int upd_policy(const upd_net *n, const float *obs, float *pi_out) {
     if (!ready(n)) return -1;
+    if (n->gaussian) return -3;
     work wk;
     carve(n, n->scratch, &wk);
     const int B = n->batch, L = n->layers, A = n->asz[L];
@@ -606,9 +632,10 @@ static void rank_neighbours(const upd_net *n, const upd_call *c, const work *wk,
 }
 
 /* One update. Returns 0; -1 without sgemm (or, in bf16, without the bf16 GEMM or the
- * twins); -2 if the call asks for more than the net was built for. */
+ * twins); -2 if the call asks for more than the net was built for; -3 for SAC's net. */
 int upd_update(const upd_net *n, const upd_call *c) {
     if (!ready(n)) return -1;
+    if (n->gaussian) return -3;  /* SAC's net: upd_sac_update */
     if (c->guided && c->rank && (c->k < 2 || c->k > n->max_k)) return -2;
     const int B = n->batch, E = n->members, L = n->layers;
     const int O = n->asz[0], A = n->asz[L], I = n->csz[0], H = n->csz[L - 1];
@@ -757,6 +784,195 @@ int upd_update(const upd_net *n, const upd_call *c) {
     adam(n->a_flat, n->ag_flat, n->a_m, n->a_v, n->a_n, c, c->a_step, c->a_bias2_sqrt,
          n->bf16 ? n->a_flat_h : NULL);
     polyak(n->at_flat, n->a_flat, n->a_n, c->tau, n->bf16 ? n->at_flat_h : NULL);
+    polyak(n->ct_flat, n->c_flat, n->c_n, c->tau, n->bf16 ? n->ct_flat_h : NULL);
+    return 0;
+}
+
+/* ---------------------------------------------------------------- SAC (ira/sac.py) */
+
+static const float LOG_2F = 0.69314718055994531f, HALF_LOG_2PIF = 0.91893853320467274f;
+
+/* softplus as torch.nn.functional.softplus (beta 1, threshold 20), and its derivative */
+static inline float softplus(float x) { return x > 20.0f ? x : log1pf(expf(x)); }
+static inline float softplus_grad(float x) {
+    if (x > 20.0f) return 1.0f;
+    const float e = expf(x);
+    return e / (e + 1.0f);
+}
+
+/* SquashedGaussianActor.sample from the Gaussian head [B, 2A] (mean, raw log_std) and the
+ * draws eps [B, A]: log_std = clamp(raw), u = mean + exp(log_std) eps, a = tanh(u) into act;
+ * u, z = (u - mean) exp(-log_std) [B, A] and log pi(a|s) [B] (losses.tanh_gaussian_log_prob:
+ * sum_j -z_j^2 / 2 - log_std_j - log(2 pi) / 2 - 2 (log 2 - u_j - softplus(-2 u_j))), in
+ * the same float operations as that PyTorch code. Returns sum_b log pi. */
+static double gaussian_sample(const upd_net *n, const float *head, const float *eps, float *u,
+                              float *act, float *z, float *logp) {
+    const int B = n->batch, A = n->asz[n->layers] / 2;
+    double sum = 0.0;
+    for (int r = 0; r < B; r++) {
+        const float *mean = head + (int64_t)r * 2 * A, *raw = mean + A;
+        float gauss = 0.0f, corr = 0.0f;
+        for (int j = 0; j < A; j++) {
+            const int64_t i = (int64_t)r * A + j;
+            float ls = raw[j];
+            ls = ls < n->log_std_min ? n->log_std_min : (ls > n->log_std_max ? n->log_std_max : ls);
+            const float ui = mean[j] + expf(ls) * eps[i];
+            const float zi = (ui - mean[j]) * expf(-ls);
+            u[i] = ui;
+            act[i] = tanhf(ui);
+            z[i] = zi;
+            gauss += -0.5f * (zi * zi) - ls - HALF_LOG_2PIF;
+            corr += 2.0f * (LOG_2F - ui - softplus(-2.0f * ui));
+        }
+        logp[r] = gauss - corr;
+        sum += logp[r];
+    }
+    return sum;
+}
+
+/* d loss / d head [B, 2A] into dhead for loss = mean_b (alpha log pi_b - min_i Q_i(s_b, a_b)),
+ * given da [B, A] = d loss / d a (through the min) and gaussian_sample's u, act, z: autograd's
+ * chain through the tanh, the log-prob's Gaussian term and tanh correction, the
+ * reparameterisation u = mean + exp(log_std) eps and the clamp (no gradient outside it). */
+static void gaussian_backward(const upd_net *n, const float *head, const float *eps,
+                              const work *wk, float alpha, float *dhead) {
+    const int B = n->batch, A = n->asz[n->layers] / 2;
+    const float k = alpha / (float)B;  /* d loss / d log pi_b */
+    for (int r = 0; r < B; r++) {
+        const float *mean = head + (int64_t)r * 2 * A, *raw = mean + A;
+        float *dmean = dhead + (int64_t)r * 2 * A, *dls = dmean + A;
+        for (int j = 0; j < A; j++) {
+            const int64_t i = (int64_t)r * A + j;
+            const int inside = raw[j] >= n->log_std_min && raw[j] <= n->log_std_max;
+            float ls = raw[j];
+            ls = ls < n->log_std_min ? n->log_std_min : (ls > n->log_std_max ? n->log_std_max : ls);
+            const float w = expf(-ls), a = wk->act[i], ui = wk->u[i];
+            const float dz = -k * wk->z[i];          /* from -z^2 / 2 */
+            const float dd = dz * w;                 /* z = (u - mean) w */
+            float du = k * (2.0f - 4.0f * softplus_grad(-2.0f * ui))  /* -correction */
+                       + dd + wk->da[i] * (1.0f - a * a);             /* tanh */
+            float g = -k - (dz * (ui - mean[j])) * w;  /* -log_std, and w = exp(-log_std) */
+            g += du * eps[i] * expf(ls);             /* u = mean + exp(log_std) eps */
+            dmean[j] = du - dd;
+            dls[j] = inside ? g : 0.0f;  /* clamp's gradient: 1 inside, ends included */
+        }
+    }
+}
+
+/* One SAC update (SACAgent.update): the critic step on the soft TD target (Eq. 5) with
+ * a' ~ pi(.|s') from the noise draws, every d-th update (update_actor) the actor step
+ * (Eq. 7, reparameterised with actor_noise, the gradient through min_i Q_i per state and
+ * through the log-prob) and the temperature step (Eq. 18), then Polyak on the target
+ * critics. The temperature alpha = exp(log_alpha) is read once, at the start. Returns 0;
+ * -1 as upd_update; -3 if the net is not SAC's. */
+int upd_sac_update(const upd_net *n, const upd_call *c) {
+    if (!ready(n)) return -1;
+    if (!n->gaussian) return -3;
+    const int B = n->batch, E = n->members, L = n->layers;
+    const int O = n->asz[0], A = n->asz[L] / 2, I = n->csz[0];
+    const int64_t ac = sum_widths(n->csz, L);
+    work wk;
+    carve(n, n->scratch, &wk);
+    float *y = wk.y, *dq = wk.dq, *m = c->metrics;
+    for (int i = 0; i < M_COUNT; i++) m[i] = 0.0f;
+    const float log_alpha = c->log_alpha[0], alpha = expf(log_alpha);
+    m[M_ALPHA] = alpha;
+
+    /* ---- soft target: y = r + gamma d (min_i Q'_i(s', a') - alpha log pi(a'|s')) */
+    part = PART_TARGET;
+    actor_forward(n, n->aw, n->ab, staged(n, wk.next_obs, c->next_obs, (int64_t)B * O),
+                  wk.tact);
+    gaussian_sample(n, layer_out(n->asz, B, wk.tact, L - 1), c->noise, wk.u, wk.act, wk.z,
+                    wk.logp);
+    concat(n, wk.x_next, c->next_obs, O, wk.act, A, B);
+    for (int e = 0; e < E; e++) {
+        const float *q = critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact);
+        for (int r = 0; r < B; r++) y[r] = (e == 0 || q[r] < y[r]) ? q[r] : y[r];
+    }
+    double ysum = 0.0;
+    for (int r = 0; r < B; r++) {
+        const float soft = y[r] - alpha * wk.logp[r];
+        y[r] = c->reward[r] + c->gamma * c->discount[r] * soft;
+        ysum += y[r];
+    }
+    m[M_Y] = (float)(ysum / B);
+    if (c->td_target)
+        for (int r = 0; r < B; r++) c->td_target[r] = y[r];
+
+    /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 */
+    concat(n, wk.x, c->obs, O, c->action, A, B);
+    double td = 0.0;
+    for (int e = 0; e < E; e++) {
+        float *acts = wk.cact + (int64_t)e * 2 * B * ac;
+        part = PART_CRITIC_FWD;
+        const float *q = critic_forward(n, n->cw, n->cb, e, wk.x, B, acts);
+        double qsum = 0.0, sq = 0.0;
+        for (int r = 0; r < B; r++) {
+            const float diff = q[r] - y[r];
+            dq[r] = 2.0f * diff / (float)B;
+            sq += (double)diff * diff;
+            qsum += q[r];
+        }
+        td += sq / B;
+        if (e < 2) m[M_Q1 + e] = (float)(qsum / B);
+        part = PART_CRITIC_BWD;
+        critic_backward(n, n->cw, e, wk.x, B, acts, dq, n->cgw, n->cgb, NULL, NULL, 0, 0,
+                        wk.g0, wk.g1);
+    }
+    m[M_TD] = m[M_CRITIC] = (float)td;
+    adam(n->c_flat, n->cg_flat, n->c_m, n->c_v, n->c_n, c, c->c_step, c->c_bias2_sqrt,
+         n->bf16 ? n->c_flat_h : NULL);
+
+    if (c->update_actor) {
+        /* ---- actor step: mean_b (alpha log pi(a_b|s_b) - min_i Q_i(s_b, a_b)) (Eq. 7), a_b
+         * = tanh(mean + std eps), at the critics after their step */
+        const float *obs = staged(n, wk.obs, c->obs, (int64_t)B * O);
+        part = PART_POLICY;
+        actor_forward(n, n->aw, n->ab, obs, wk.aact);
+        const float *head = layer_out(n->asz, B, wk.aact, L - 1);
+        const double lpsum = gaussian_sample(n, head, c->actor_noise, wk.u, wk.act, wk.z,
+                                             wk.logp);
+        part = PART_Q1;
+        concat(n, wk.x, c->obs, O, wk.act, A, B);
+        for (int e = 0; e < E; e++) {
+            const float *q = critic_forward(n, n->cw, n->cb, e, wk.x, B,
+                                            wk.cact + (int64_t)e * 2 * B * ac);
+            for (int r = 0; r < B; r++)
+                if (e == 0 || q[r] < y[r]) y[r] = q[r], wk.argmin[r] = e;  /* y: min_i Q_i */
+        }
+        double loss = 0.0;
+        for (int r = 0; r < B; r++) loss += alpha * wk.logp[r] - y[r];
+        m[M_ACTOR] = (float)(loss / B);
+        /* d loss / d a: -1/B through the member that gave each state's min */
+        part = PART_Q1_BWD;
+        float *dx = wk.x_next;  /* d loss / d (s, a) [B, I] */
+        for (int64_t i = 0; i < (int64_t)B * A; i++) wk.da[i] = 0.0f;
+        for (int e = 0; e < E; e++) {
+            int used = 0;
+            for (int r = 0; r < B; r++) {
+                dq[r] = wk.argmin[r] == e ? -1.0f / (float)B : 0.0f;
+                used |= wk.argmin[r] == e;
+            }
+            if (!used) continue;
+            critic_backward(n, n->cw, e, wk.x, B, wk.cact + (int64_t)e * 2 * B * ac, dq, NULL,
+                            NULL, dx, NULL, 0, 0, wk.g0, wk.g1);
+            for (int r = 0; r < B; r++)
+                for (int j = 0; j < A; j++) wk.da[r * A + j] += dx[(int64_t)r * I + O + j];
+        }
+        gaussian_backward(n, head, c->actor_noise, &wk, alpha, wk.dpi);
+        part = PART_ACTOR_BWD;
+        actor_backward(n, obs, wk.aact, wk.dpi, wk.g0, wk.g1);
+        adam(n->a_flat, n->ag_flat, n->a_m, n->a_v, n->a_n, c, c->a_step, c->a_bias2_sqrt,
+             n->bf16 ? n->a_flat_h : NULL);
+
+        /* ---- temperature step: J = -mean_b log(alpha) (log pi_b + H_target) (Eq. 18) */
+        const double mean_lp = lpsum / B;
+        const float grad = (float)-(mean_lp + c->target_entropy);
+        m[M_TEMPERATURE] = (float)(-log_alpha * (mean_lp + c->target_entropy));
+        m[M_ENTROPY] = (float)-mean_lp;
+        adam(c->log_alpha, &grad, c->alpha_m, c->alpha_v, 1, c, c->t_step, c->t_bias2_sqrt,
+             NULL);
+    }
     polyak(n->ct_flat, n->c_flat, n->c_n, c->tau, n->bf16 ? n->ct_flat_h : NULL);
     return 0;
 }

@@ -231,9 +231,9 @@ def validate(config: config_dict.ConfigDict) -> None:
         _validate_sac(config)
     elif spec.learner == "ppo":
         _validate_ppo(config)
-    if config.agent.backend == "native" and spec.learner != "td3":
-        raise ConfigError(f"agent.backend=native implements the TD3-family update, not "
-                          f"{config.algorithm}: set --config.agent.backend=torch")
+    if config.agent.backend == "native" and spec.learner not in ("td3", "sac"):
+        raise ConfigError(f"agent.backend=native implements the TD3-family and SAC updates, "
+                          f"not {config.algorithm}: set --config.agent.backend=torch")
     if config.agent.backend == "native":
         infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
         if spec.peer or infonce:

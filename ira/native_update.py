@@ -23,8 +23,13 @@ checkpoint load: any in-place torch write bumps the tensors' version counters) t
 rebuilt before the next call. A CPU without bf16 matrix instructions is refused
 (`bf16_unsupported`).
 
+SAC (`SACAgent`, ira/sac.py) runs through `update_sac` (the kernel's `upd_sac_update`): the
+Gaussian draws come from the agent's generator, the temperature step is done in the kernel
+too, and the same tensors (flat parameters, the three Adam states, log alpha) are updated in
+place, so SAC's checkpoints do not know the backend either (tests/test_native_sac.py).
+
 Only for what the kernel implements: the CPU; TD3, DDPG, IRA (RDE or no representation
-term), IRA on DDPG and NNTD3; MLPs with 1 to 7 hidden layers. InfoNCE (IRA(CL)) and PEER
+term), IRA on DDPG, NNTD3 and SAC; MLPs with 1 to 7 hidden layers. InfoNCE (IRA(CL)) and PEER
 are refused at start-up (`unsupported`), never run on the other backend silently.
 """
 
@@ -40,10 +45,14 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 3  # must match UPD_ABI in _update.c
+_ABI = 4  # must match UPD_ABI in _update.c
 _MAXL = 8
-# metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms
-M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW = range(10)
+# metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
+# M_ALPHA, M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss,
+# -mean_b log pi(a|s)
+(M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW, M_ALPHA,
+ M_TEMPERATURE, M_ENTROPY) = range(13)
+M_COUNT = 13
 # The parts of an update (PART_* in _update.c) that NativeUpdate(fp32_parts=...) can keep in
 # fp32 in bf16 precision, and the default: the actor step's forward path, pi(s) and
 # Q1(s, pi(s)), which the policy gradient dQ1/da (a small difference of large terms) is
@@ -76,7 +85,8 @@ class _Net(ctypes.Structure):
         ("c_flat_h", ctypes.c_void_p), ("ct_flat_h", ctypes.c_void_p),
         ("scratch_h", ctypes.c_void_p), ("scratch_n", ctypes.c_int64),
         ("trace", ctypes.c_void_p), ("trace_cap", _I32), ("fp32_parts", _I32),
-        ("rank_plain", _I32),
+        ("rank_plain", _I32), ("gaussian", _I32), ("log_std_min", _F32),
+        ("log_std_max", _F32),
     ]
 
 
@@ -94,6 +104,8 @@ class _Call(ctypes.Structure):
         ("alpha", _F32), ("mu", _F32), ("gag_mean", _I32), ("gag_scale", _I32),
         ("neighbours", _P), ("target_q", _P), ("opt", ctypes.c_void_p),
         ("sub", ctypes.c_void_p), ("a_opt", _P), ("metrics", _P), ("td_target", _P),
+        ("actor_noise", _P), ("log_alpha", _P), ("alpha_m", _P), ("alpha_v", _P),
+        ("t_step", _F32), ("t_bias2_sqrt", _F32), ("target_entropy", _F32),
     ]
 
 
@@ -163,6 +175,8 @@ def _load() -> ctypes.CDLL:
     lib.upd_policy.restype = ctypes.c_int
     lib.upd_update.argtypes = [ctypes.POINTER(_Net), ctypes.POINTER(_Call)]
     lib.upd_update.restype = ctypes.c_int
+    lib.upd_sac_update.argtypes = [ctypes.POINTER(_Net), ctypes.POINTER(_Call)]
+    lib.upd_sac_update.restype = ctypes.c_int
     lib.upd_sync.argtypes = [ctypes.POINTER(_Net)]
     lib.upd_sync.restype = ctypes.c_int
     lib.upd_gemm_loop.argtypes = [ctypes.POINTER(_Net), *[ctypes.c_int] * 6, ctypes.c_void_p,
@@ -173,14 +187,21 @@ def _load() -> ctypes.CDLL:
     return lib
 
 
+def _is_sac(agent) -> bool:
+    from ira.sac import SACAgent  # here: ira.sac imports this module
+
+    return isinstance(agent, SACAgent)
+
+
 def unsupported(agent) -> str | None:
     """Why this agent's update cannot run natively, or None if it can."""
     if agent.device.type != "cpu":
         return f"it runs on the CPU, not {agent.device}"
-    if agent.peer_beta > 0:
-        return "it does not implement PEER"
-    if agent.representation == "infonce":
-        return "it does not implement IRA(CL)'s InfoNCE term"
+    if not _is_sac(agent):
+        if agent.peer_beta > 0:
+            return "it does not implement PEER"
+        if agent.representation == "infonce":
+            return "it does not implement IRA(CL)'s InfoNCE term"
     if not 2 <= len(agent.actor.layers) <= _MAXL:
         return f"it needs 1 to {_MAXL - 1} hidden layers"
     return None
@@ -203,13 +224,16 @@ class NativeUpdate:
             raise native.NativeBuildError(why)
         self.agent = agent
         self.precision = precision
+        self.sac = _is_sac(agent)  # SAC's update (upd_sac_update), else the TD3 family's
         self.lib = _load()
         a, c = agent.actor, agent.critic
         b, act_dim = agent.batch_size, agent.act_dim
         k = agent.k if agent.uses_retrieval else 0
+        # SAC has no target actor: the kernel's target-actor pointers alias the actor's
+        actor_target_flat = agent.actor_flat if self.sac else agent.actor_target_flat
         self.actor_grad = torch.zeros_like(agent.actor_flat)
         self.critic_grad = torch.zeros_like(agent.critic_flat)
-        self.metrics = torch.zeros(10)
+        self.metrics = torch.zeros(M_COUNT)
         self.pi = torch.zeros(b, act_dim)
         self.target_q = torch.zeros(b, max(k, 1))
         self.opt = torch.zeros(b, dtype=torch.int64)
@@ -219,7 +243,10 @@ class NativeUpdate:
         net = _Net()
         layers = len(a.layers)
         net.batch, net.members, net.layers = b, c.num_members, layers
-        net.max_k = k if agent.anchor == "best_of_k" else 0
+        net.max_k = k if not self.sac and agent.anchor == "best_of_k" else 0
+        if self.sac:
+            net.gaussian = 1
+            net.log_std_min, net.log_std_max = a.log_std_min, a.log_std_max
         net.asz[:layers + 1] = [a.layers[0].in_features] + [m.out_features for m in a.layers]
         net.csz[:layers + 1] = [c.weights[0].shape[1]] + [w.shape[2] for w in c.weights]
 
@@ -231,7 +258,7 @@ class NativeUpdate:
 
         aw, ab = [m.weight for m in a.layers], [m.bias for m in a.layers]
         cw, cb = list(c.weights), list(c.biases)
-        for flat, prefix in ((agent.actor_flat, "a"), (agent.actor_target_flat, "at"),
+        for flat, prefix in ((agent.actor_flat, "a"), (actor_target_flat, "at"),
                              (self.actor_grad, "ag")):
             bind(flat, agent.actor_flat, aw, prefix + "w")
             bind(flat, agent.actor_flat, ab, prefix + "b")
@@ -241,22 +268,25 @@ class NativeUpdate:
             bind(flat, agent.critic_flat, cb, prefix + "b")
         ao, co = agent.actor_opt, agent.critic_opt
         net.a_flat, net.at_flat, net.ag_flat = map(
-            _ptr, (agent.actor_flat, agent.actor_target_flat, self.actor_grad))
+            _ptr, (agent.actor_flat, actor_target_flat, self.actor_grad))
         net.a_m, net.a_v = _ptr(ao.exp_avg), _ptr(ao.exp_avg_sq)
         net.c_flat, net.ct_flat, net.cg_flat = map(
             _ptr, (agent.critic_flat, agent.critic_target_flat, self.critic_grad))
         net.c_m, net.c_v = _ptr(co.exp_avg), _ptr(co.exp_avg_sq)
         net.a_n, net.c_n = agent.actor_flat.numel(), agent.critic_flat.numel()
         net.sgemm = _sgemm_address()
-        self._flats = (agent.actor_flat, agent.actor_target_flat, agent.critic_flat,
+        self._flats = (agent.actor_flat, actor_target_flat, agent.critic_flat,
                        agent.critic_target_flat)
         if precision == "bf16":
             net.bf16, net.gemm_bf16 = 1, _torch_symbol("cblas_gemm_bf16bf16f32")
             net.fp32_parts = sum(PARTS[p] for p in fp32_parts)
             net.rank_plain = int(not rank_delta)
-            # the bf16 shadows of the four parameter vectors, same layout
-            self.shadows = tuple(torch.zeros(f.numel(), dtype=torch.bfloat16)
-                                 for f in self._flats)
+            # the bf16 shadows of the four parameter vectors, same layout (SAC: the
+            # target actor's is the actor's)
+            shadows = [torch.zeros(f.numel(), dtype=torch.bfloat16) for f in self._flats]
+            if self.sac:
+                shadows[1] = shadows[0]
+            self.shadows = tuple(shadows)
             net.a_flat_h, net.at_flat_h, net.c_flat_h, net.ct_flat_h = (
                 t.data_ptr() for t in self.shadows)
         count = int(self.lib.upd_scratch_floats(ctypes.byref(net)))
@@ -274,12 +304,21 @@ class NativeUpdate:
 
         call = _Call()
         call.gamma, call.tau = agent.gamma, agent.tau
-        call.noise_std, call.noise_clip = agent.target_noise, agent.target_noise_clip
         call.beta1, call.beta2, call.eps = ao.beta1, ao.beta2, ao.eps
         call.k, call.rank = max(k, 1), int(net.max_k > 0)
-        call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(agent.representation, 0)
-        call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
-        call.gag_scale = {"none": 0, "q": 1, "grad": 2}[agent.gag_scale]
+        if self.sac:  # the same Adam betas and eps for the three optimisers (FlatAdam's)
+            to = agent.alpha_opt
+            if {(o.beta1, o.beta2, o.eps) for o in (ao, co, to)} != {(ao.beta1, ao.beta2, ao.eps)}:
+                raise ValueError("the native update needs one set of Adam betas and eps")
+            call.log_alpha = _ptr(agent.log_alpha)
+            call.alpha_m, call.alpha_v = _ptr(to.exp_avg), _ptr(to.exp_avg_sq)
+            call.target_entropy = agent.target_entropy
+        else:
+            call.noise_std, call.noise_clip = agent.target_noise, agent.target_noise_clip
+            call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(
+                agent.representation, 0)
+            call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
+            call.gag_scale = {"none": 0, "q": 1, "grad": 2}[agent.gag_scale]
         call.target_q, call.a_opt = _ptr(self.target_q), _ptr(self.a_opt)
         call.opt, call.sub = self.opt.data_ptr(), self.sub.data_ptr()
         call.metrics, call.td_target = _ptr(self.metrics), _ptr(self.td_target)
@@ -297,6 +336,11 @@ class NativeUpdate:
         if obs.shape[0] != self.net.batch:
             raise ValueError(f"the native update was built for batches of {self.net.batch}, "
                              f"got {obs.shape[0]}")
+
+    def _require(self, sac: bool) -> None:
+        if self.sac != sac:
+            raise TypeError(f"this NativeUpdate runs {'SAC' if self.sac else 'TD3-family'} "
+                            f"updates: call {'update_sac' if self.sac else 'update'}()")
 
     def _sync_shadows(self) -> None:
         """bf16: rebuilds the parameters' shadows if a torch op wrote the parameters since
@@ -341,6 +385,7 @@ class NativeUpdate:
 
     def policy(self, obs: torch.Tensor) -> torch.Tensor:
         """pi(obs) [B, A] for a guided update's retrieval (a buffer the next call reuses)."""
+        self._require(sac=False)
         self._check_batch(obs)
         self._sync_shadows()
         self._obs = obs  # the update must see the same states
@@ -353,11 +398,12 @@ class NativeUpdate:
         """One update on `batch` (see Agent.update); noise [B, A] standard normal draws;
         `neighbours` [B, K, A] of `policy(batch.obs)` for a guided update.
 
-        Returns the metrics vector [10] (slots M_*), overwritten by the next call, as are
+        Returns the metrics vector [M_COUNT] (slots M_*), overwritten by the next call, as are
         `td_target` [B] (Eq. 10's y) and, after a guided update, the ranking's `target_q`,
         `opt`, `sub` and `a_opt`.
         """
         agent = self.agent
+        self._require(sac=False)
         self._check_batch(batch.obs)
         if neighbours is not None and batch.obs is not self._obs:
             raise ValueError("a guided native update needs policy(batch.obs) first")
@@ -379,6 +425,41 @@ class NativeUpdate:
             c.a_step, c.a_bias2_sqrt = ao.step_scalars()
         self._sync_shadows()
         status = self.lib.upd_update(ctypes.byref(self.net), ctypes.byref(c))
+        if status != 0:
+            raise native.NativeBuildError(f"the native update failed (status {status})")
+        return self.metrics
+
+    def update_sac(self, batch, noise: torch.Tensor,
+                   actor_noise: torch.Tensor | None) -> torch.Tensor:
+        """One SAC update on `batch` (see SACAgent.update): noise [B, A] the standard normal
+        draws of a' ~ pi(.|s'), actor_noise [B, A] those of the actor step's a ~ pi(.|s)
+        (None: no actor and temperature step this time). Works in place on the agent's
+        parameters, Adam moments and step counts, log(alpha) included.
+
+        Returns the metrics vector [M_COUNT] (slots M_*; M_ACTOR, M_TEMPERATURE and M_ENTROPY
+        only after an actor step), overwritten by the next call, as is `td_target` [B].
+        """
+        agent = self.agent
+        self._require(sac=True)
+        self._check_batch(batch.obs)
+        update_actor = actor_noise is not None
+        tensors = [self._check(t) for t in (batch.obs, batch.action, batch.reward,
+                                             batch.discount, batch.next_obs, noise,
+                                             actor_noise if update_actor else noise)]
+        c = self.call
+        c.obs, c.action, c.reward, c.discount, c.next_obs, c.noise, c.actor_noise = map(
+            _ptr, tensors)
+        co, ao, to = agent.critic_opt, agent.actor_opt, agent.alpha_opt
+        co.steps += 1
+        c.c_step, c.c_bias2_sqrt = co.step_scalars()
+        c.update_actor = int(update_actor)
+        if update_actor:
+            ao.steps += 1
+            c.a_step, c.a_bias2_sqrt = ao.step_scalars()
+            to.steps += 1
+            c.t_step, c.t_bias2_sqrt = to.step_scalars()
+        self._sync_shadows()
+        status = self.lib.upd_sac_update(ctypes.byref(self.net), ctypes.byref(c))
         if status != 0:
             raise native.NativeBuildError(f"the native update failed (status {status})")
         return self.metrics

@@ -12,6 +12,11 @@ The same pieces as TD3 (`ira/agent.py`): `EnsembleCritic` (twin critics as one b
 network), flat parameter vectors with `FlatAdam`, the replay buffer, the loop, evaluation,
 checkpoints and sinks. Evaluation acts with the mean action tanh(mean(s)). Nothing here
 calls `.item()`: metrics come back as 0-d tensors and only when asked for.
+
+`agent.backend = "native"` runs the same update in ira/_update.c (`upd_sac_update`, through
+ira/native_update.py) on this agent's own tensors: the Gaussian draws still come from
+`self.generator` in the same order, so metrics, checkpoints and the random stream do not
+depend on the backend (results agree to float rounding, tests/test_native_sac.py).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import numpy as np
 import torch
 
 from ira import losses
+from ira import native_update as nu
 from ira.buffers import Batch
 from ira.networks import EnsembleCritic, SquashedGaussianActor, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
@@ -65,6 +71,11 @@ class SACAgent:
                                else float(sac.target_entropy))
         self.generator = torch.Generator(self.device).manual_seed(seed + 1)
         self.num_updates = 0
+        self.batch_size = agent.batch_size
+        self.backend = agent.backend
+        self.precision = agent.precision  # fp32 | bf16 (bf16: native only, validated)
+        self._native = (nu.NativeUpdate(self, self.precision) if self.backend == "native"
+                        else None)
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -92,6 +103,8 @@ class SACAgent:
     # ------------------------------------------------------------------ learning
     def update(self, batch: Batch, want_metrics: bool = False) -> dict[str, torch.Tensor] | None:
         """One gradient update on `batch`; returns detached scalar metrics if asked."""
+        if self._native is not None:
+            return self._update_native(batch, want_metrics)
         obs, action = batch.obs, batch.action
         alpha = self.alpha  # this update's temperature (its own step comes last)
 
@@ -131,6 +144,30 @@ class SACAgent:
                 m["train/actor_loss"] = actor_loss.detach()
                 m["train/temperature_loss"] = temperature_loss.detach()
                 m["train/entropy"] = -log_prob.detach().mean()  # a one-sample estimate
+        return m
+
+    def _update_native(self, batch: Batch, want_metrics: bool
+                       ) -> dict[str, torch.Tensor] | None:
+        """The same update as above through ira/_update.c (agent.backend = "native"); the
+        draws come from the generator in the same order (a' first, then the actor step's)."""
+        update_actor = (self.num_updates + 1) % self.policy_delay == 0
+        shape = batch.action.shape
+        noise = torch.randn(shape, generator=self.generator, device=self.device)
+        actor_noise = (torch.randn(shape, generator=self.generator, device=self.device)
+                       if update_actor else None)
+        values = self._native.update_sac(batch, noise, actor_noise)
+        self.num_updates += 1
+        if not want_metrics:
+            return None
+        v = values.clone()
+        m = {"train/critic_loss": v[nu.M_CRITIC], "train/q1": v[nu.M_Q1],
+             "train/target_q": v[nu.M_Y], "train/alpha": v[nu.M_ALPHA]}
+        if self.critic.num_members > 1:
+            m["train/q2"] = v[nu.M_Q2]
+        if update_actor:
+            m["train/actor_loss"] = v[nu.M_ACTOR]
+            m["train/temperature_loss"] = v[nu.M_TEMPERATURE]
+            m["train/entropy"] = v[nu.M_ENTROPY]
         return m
 
     # ------------------------------------------------------------------ state

@@ -288,8 +288,8 @@ def test_config_defaults_are_the_authors():
     ("alh.noise", -0.1, "alh.noise must be >= 0"),
     ("alh.hidden", (16, 0), "alh.hidden must be positive layer widths"),
     ("agent.batch_size", 2, "agent.batch_size must be >= 3"),
-    ("agent.backend", "native", "agent.backend=native implements the TD3-family update, "
-     "not alh"),
+    ("agent.backend", "native", "agent.backend=native implements the TD3-family and SAC "
+     "updates, not alh"),
 ])
 def test_bad_alh_values_get_one_line_messages(path, value, match):
     c = tiny_config("alh", **{path: value, "agent.replay_size": 10_000})

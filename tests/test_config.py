@@ -49,7 +49,6 @@ def test_bad_values_get_one_line_messages(path, value, match):
 
 
 @pytest.mark.parametrize("algorithm,path,value,match", [
-    ("sac", "agent.backend", "native", "native implements the TD3-family update, not sac"),
     ("ppo", "agent.backend", "native", "not ppo: set --config.agent.backend=torch"),
     ("sac", "sac.init_temperature", 0.0, "sac.init_temperature must be positive"),
     ("sac", "sac.log_std_min", 3.0, "must be below sac.log_std_max"),

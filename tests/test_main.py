@@ -126,7 +126,7 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     (["--config=configs/cheetah.py", "--config.ira.k=1"], "ira.k must be >= 2"),
     (["--config=configs/cheetah.py", "--workdir=/etc/hostname/run"], "pass a writable --workdir"),
     (["--config=configs/cheetah.py:peer", "--config.agent.backend=native"], "agent.backend=torch"),
-    (["--config=configs/cheetah.py:sac", "--config.agent.backend=native"], "agent.backend=torch"),
+    (["--config=configs/cheetah.py:ppo", "--config.agent.backend=native"], "agent.backend=torch"),
     (["--config=configs/cheetah.py:ppo", "--config.ppo.minibatches=3"], "ppo.minibatches"),
     (["--config=configs/nope.py"], "nope.py"),
     pytest.param(["--config=configs/cheetah.py", "--device=cuda"], "pass --device=cpu",
