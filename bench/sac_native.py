@@ -89,6 +89,24 @@ def check(updates: int) -> None:
     for name in ("actor_flat", "critic_flat", "critic_target_flat", "log_alpha"):
         d = [(getattr(torch_sac, name) - getattr(o, name)).abs() for o in (native_sac, control)]
         print(f"| {name} | " + " | ".join(f"{x.max():.2e} / {x.mean():.2e}" for x in d) + " |")
+    if nu.bf16_unsupported() is not None:
+        return
+    # bf16 against fp32 from the state these updates reached (one update, the same batch)
+    fp32 = SACAgent(config("sac", "native"), OBS, ACT, 0)
+    bf16 = SACAgent(config("sac", "native", "bf16"), OBS, ACT, 0)
+    print("\nbf16 vs fp32 native from that state, cosine of the gradients on 5 batches:")
+    cos = {"critic_grad": [], "actor_grad": []}
+    for _ in range(5):
+        fp32.load_state_dict(torch_sac.state_dict())
+        bf16.load_state_dict(torch_sac.state_dict())
+        batch = replay.sample(256)
+        fp32.update(batch)
+        bf16.update(batch)
+        for name in cos:
+            cos[name].append(torch.cosine_similarity(getattr(fp32._native, name),
+                                                     getattr(bf16._native, name), dim=0).item())
+    for name, v in cos.items():
+        print(f"  {name}: min {min(v):.5f}, median {statistics.median(v):.5f}")
 
 
 def main() -> None:

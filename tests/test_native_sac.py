@@ -153,6 +153,26 @@ def test_a_checkpoint_moves_between_backends():
     assert torch.equal(ref.generator.get_state(), back.generator.get_state())
 
 
+def test_a_native_checkpoint_resumes_bit_identically():
+    data = batches(5, 64, seed=6)
+    first = SACAgent(config(policy_delay=2), OBS, ACT, 3)
+    for b in data[:3]:
+        first.update(b)
+    second = SACAgent(config(policy_delay=2), OBS, ACT, 12)  # nothing of its own survives
+    second.load_state_dict(first.state_dict())
+    for b in data[3:]:
+        want = first.update(b, want_metrics=True)
+        got = second.update(b, want_metrics=True)
+        assert {k: v.item() for k, v in got.items()} == {k: v.item() for k, v in want.items()}
+    a, b = first.state_dict(), second.state_dict()
+    for key in a:
+        if isinstance(a[key], dict):
+            assert all(torch.equal(torch.as_tensor(a[key][k]), torch.as_tensor(b[key][k]))
+                       for k in a[key]), key
+        else:
+            assert torch.equal(torch.as_tensor(a[key]), torch.as_tensor(b[key])), key
+
+
 def test_the_log_std_bounds_are_respected():
     low, high = -0.3, 0.2
     ref, nat = pair(log_std_min=low, log_std_max=high)
