@@ -17,7 +17,7 @@ def get_config(domain: str = "cheetah", task: str = "run",
                algorithm: str = "ira") -> config_dict.ConfigDict:
     c = config_dict.ConfigDict()
 
-    # td3 | ddpg | ira (IRA on TD3) | ira_ddpg | nntd3 | peer | alh | sac | ppo.
+    # td3 | ddpg | ira (IRA on TD3) | ira_ddpg | nntd3 | peer | alh | sac | ppo | mbpo.
     c.algorithm = algorithm
 
     c.env = config_dict.ConfigDict()
@@ -39,7 +39,9 @@ def get_config(domain: str = "cheetah", task: str = "run",
     # loses minutes, not hours. SIGINT/SIGTERM always checkpoint before exiting.
     c.checkpoint_minutes = 10.0
     c.log_every = 1_000  # training metrics are recorded every this many updates
-    c.updates_per_step = 1
+    # Gradient updates per policy step after start_steps; None: the algorithm's default (1;
+    # MBPO 20, configs/cheetah.py 40 as the authors' HalfCheetah).
+    c.updates_per_step = placeholder(int)
 
     c.agent = config_dict.ConfigDict()
     c.agent.hidden = (256, 256)
@@ -132,6 +134,37 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.ppo.obs_clip = 10.0  # normalised observations are clipped to +-this
     c.ppo.scale_rewards = True  # rewards / running std of the discounted return
     c.ppo.reward_clip = 10.0  # scaled rewards are clipped to +-this
+
+    # MBPO (algorithm=mbpo): Janner et al. 2019, "When to Trust Your Model: Model-Based
+    # Policy Optimization" (arXiv:1906.08253), as their public code (jannerm/mbpo) runs it:
+    # `examples/config/{halfcheetah,walker2d}/0.py` (the per-task settings), `mbpo/models/
+    # constructor.py` (the network), `bnn.py` (its training), `mbpo/algorithms/mbpo.py` (the
+    # rest). The policy is SAC (sac.*, agent.*: the same learner). Counts are policy steps
+    # (theirs: gym steps, no action repeat). Ignored by the other algorithms. ira/mbpo.py.
+    c.mbpo = config_dict.ConfigDict()
+    c.mbpo.ensemble_size = 7  # num_networks
+    c.mbpo.num_elites = 5  # the members with the lowest held-out MSE, used in rollouts
+    c.mbpo.model_hidden = (200, 200, 200, 200)  # swish layers (constructor.py, hidden_dim)
+    # L2 rates per layer, the output layer's last (constructor.py), added to the loss.
+    c.mbpo.model_weight_decay = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    c.mbpo.model_lr = 1e-3  # Adam (constructor.py)
+    c.mbpo.model_batch_size = 256  # _train_model(batch_size=256)
+    c.mbpo.holdout_ratio = 0.2  # of the replay buffer, held out for early stopping/elites
+    c.mbpo.max_holdout = 5000  # held-out transitions at most (bnn.py's max_logging)
+    # Early stopping: stop after this + 1 epochs in which no member's held-out MSE fell by
+    # more than 1 % (bnn.py's max_epochs_since_update).
+    c.mbpo.max_epochs_since_update = 5
+    c.mbpo.model_max_epochs = placeholder(int)  # a cap on epochs per fit; None: none (theirs)
+    c.mbpo.log_var_bound_coef = 0.01  # weight of sum(max_log_var) - sum(min_log_var) (bnn.py)
+    c.mbpo.model_train_freq = 250  # policy steps between model fits (each followed by rollouts)
+    c.mbpo.rollout_batch_size = 100_000  # rollouts branched per fit (theirs)
+    # (min_epoch, max_epoch, min_length, max_length): the rollout length k grows linearly
+    # from min_length after min_epoch to max_length at max_epoch (halfcheetah and walker2d:
+    # [20, 150, 1, 1], so k = 1; hopper [20, 150, 1, 15]).
+    c.mbpo.rollout_schedule = (20, 150, 1, 1)
+    c.mbpo.epoch_length = 1000  # policy steps per epoch (of the schedule and the buffer)
+    c.mbpo.model_retain_epochs = 1  # the model buffer keeps this many epochs of rollouts
+    c.mbpo.real_ratio = 0.05  # real transitions in each SAC batch (int(256 x 0.05) = 12)
 
     # PEER's representation term (only for algorithm=peer).
     c.peer = config_dict.ConfigDict()

@@ -74,6 +74,49 @@ class ReplayBuffer:
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def add_batch(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
+                  discount: torch.Tensor, next_obs: torch.Tensor) -> None:
+        """Appends m transitions at once (obs [m, O], action [m, A], reward [m], discount [m],
+        next_obs [m, O]), in order; only the newest `capacity` survive when m exceeds it."""
+        m = obs.shape[0]
+        fields = (obs, action, reward, discount, next_obs)
+        if m > self.capacity:
+            fields = tuple(f[m - self.capacity:] for f in fields)
+            self.ptr = (self.ptr + m - self.capacity) % self.capacity
+            m = self.capacity
+        first = min(m, self.capacity - self.ptr)
+        for name, value in zip(("obs", "action", "reward", "discount", "next_obs"), fields):
+            dest = getattr(self, name)
+            value = value.to(dest.device)
+            dest[self.ptr:self.ptr + first] = value[:first]
+            if first < m:
+                dest[:m - first] = value[first:]
+        self.ptr = (self.ptr + m) % self.capacity
+        self.size = min(self.size + m, self.capacity)
+
+    def time_order(self) -> torch.Tensor:
+        """Slots of the stored transitions, oldest first: [size]."""
+        if self.size < self.capacity:
+            return torch.arange(self.size)
+        return (torch.arange(self.capacity) + self.ptr) % self.capacity
+
+    def resize(self, capacity: int) -> None:
+        """A new capacity, keeping the newest min(size, capacity) transitions (in time order
+        from slot 0) and the sampling generator."""
+        keep = self.time_order()[max(self.size - capacity, 0):]
+        old = {name: getattr(self, name)[keep]
+               for name in ("obs", "action", "reward", "discount", "next_obs")}
+        check_fits(self.nbytes // self.capacity * capacity,
+                   f"the replay buffer ({capacity} transitions)")
+        self.nbytes = self.nbytes // self.capacity * capacity
+        self.capacity = int(capacity)
+        for name, value in old.items():
+            full = torch.zeros((self.capacity, *value.shape[1:]))
+            full[:len(keep)] = value
+            setattr(self, name, full)
+        self.size = len(keep)
+        self.ptr = self.size % self.capacity
+
     def sample(self, batch_size: int, device: torch.device | str = "cpu") -> Batch:
         """Uniform sample with replacement from the filled part of the buffer."""
         if self.size == 0:

@@ -31,8 +31,10 @@ class AlgorithmSpec:
     peer: bool = False
     # Which learner runs it: "td3" (ira/agent.py: TD3/DDPG and IRA's family), "alh"
     # (ira/alh.py: TD3 on [s, hypothesis] with the hypothesis model), "sac" (ira/sac.py) or
-    # "ppo" (ira/ppo.py, on-policy: its own trainer, no replay buffer).
+    # "ppo" (ira/ppo.py, on-policy: its own trainer, no replay buffer) or "mbpo"
+    # (ira/mbpo.py: SAC's learner with the dynamics model, its own trainer).
     learner: str = "td3"
+    updates_per_step: int = 1  # the default of the top-level updates_per_step
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -48,6 +50,9 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "sac": AlgorithmSpec(2, 1, 0.0, "none", False, learner="sac"),
     # PPO: none of the off-policy switches apply (its settings are under ppo.*).
     "ppo": AlgorithmSpec(1, 1, 0.0, "none", False, learner="ppo"),
+    # MBPO (Janner et al. 2019): SAC's switches; 20 updates per step (their n_train_repeat
+    # on Walker2d and Hopper; HalfCheetah's 40 is set in configs/cheetah.py).
+    "mbpo": AlgorithmSpec(2, 1, 0.0, "none", False, learner="mbpo", updates_per_step=20),
 }
 
 # Fields a resumed run may change (the budget and what is logged, which does not change
@@ -73,6 +78,14 @@ ADDED_KEYS: dict[str, Any] = {
     "ppo.normalize_advantages": True, "ppo.target_kl": None, "ppo.init_log_std": 0.0,
     "ppo.normalize_obs": True, "ppo.obs_clip": 10.0, "ppo.scale_rewards": True,
     "ppo.reward_clip": 10.0,
+    # The mbpo.* group (no earlier run used it: its defaults).
+    "mbpo.ensemble_size": 7, "mbpo.num_elites": 5, "mbpo.model_hidden": [200, 200, 200, 200],
+    "mbpo.model_weight_decay": [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4], "mbpo.model_lr": 1e-3,
+    "mbpo.model_batch_size": 256, "mbpo.holdout_ratio": 0.2, "mbpo.max_holdout": 5000,
+    "mbpo.max_epochs_since_update": 5, "mbpo.model_max_epochs": None,
+    "mbpo.log_var_bound_coef": 0.01, "mbpo.model_train_freq": 250,
+    "mbpo.rollout_batch_size": 100_000, "mbpo.rollout_schedule": [20, 150, 1, 1],
+    "mbpo.epoch_length": 1000, "mbpo.model_retain_epochs": 1, "mbpo.real_ratio": 0.05,
 }
 
 _CHOICES = {
@@ -95,13 +108,19 @@ _POSITIVE = (
     "ira.buffer_size", "ira.mu_stages", "ira.mu_decay_steps", "ira.mu_interval",
 )
 # Checked only for the learner that reads them.
+_MBPO_POSITIVE = ("mbpo.ensemble_size", "mbpo.num_elites", "mbpo.model_lr",
+                  "mbpo.model_batch_size", "mbpo.max_holdout", "mbpo.model_train_freq",
+                  "mbpo.rollout_batch_size", "mbpo.epoch_length", "mbpo.model_retain_epochs")
 _POSITIVE_BY_LEARNER = {
     "sac": ("sac.init_temperature", "sac.temperature_lr"),
+    "mbpo": ("sac.init_temperature", "sac.temperature_lr", *_MBPO_POSITIVE),
     "ppo": ("ppo.lr", "ppo.adam_eps", "ppo.anneal_steps", "ppo.rollout_steps", "ppo.epochs",
             "ppo.minibatches", "ppo.clip", "ppo.max_grad_norm", "ppo.obs_clip",
             "ppo.reward_clip"),
 }
-_NON_NEGATIVE_BY_LEARNER = {"ppo": ("ppo.value_coef", "ppo.entropy_coef")}
+_NON_NEGATIVE_BY_LEARNER = {"ppo": ("ppo.value_coef", "ppo.entropy_coef"),
+                            "mbpo": ("mbpo.max_epochs_since_update",
+                                     "mbpo.log_var_bound_coef")}
 _NON_NEGATIVE = (
     "start_steps", "agent.actor_lr", "agent.critic_lr", "agent.tau", "agent.target_noise",
     "agent.target_noise_clip", "agent.exploration_noise", "ira.alpha", "ira.mu_start",
@@ -149,6 +168,8 @@ def resolve(config: config_dict.ConfigDict) -> config_dict.ConfigDict:
     """Returns a validated copy with the algorithm's defaults filled in."""
     config = config_dict.ConfigDict(config.to_dict(), type_safe=True)
     spec = spec_of(config)
+    if config.updates_per_step is None:  # first: the mu horizon below counts updates
+        _set(config, "updates_per_step", spec.updates_per_step)
     defaults = {
         "agent.num_critics": spec.num_critics,
         "agent.policy_delay": spec.policy_delay,
@@ -229,6 +250,9 @@ def validate(config: config_dict.ConfigDict) -> None:
         _validate_alh(config)
     elif spec.learner == "sac":
         _validate_sac(config)
+    elif spec.learner == "mbpo":
+        _validate_sac(config)
+        _validate_mbpo(config)
     elif spec.learner == "ppo":
         _validate_ppo(config)
     if config.agent.backend == "native" and spec.learner != "td3":
@@ -240,6 +264,9 @@ def validate(config: config_dict.ConfigDict) -> None:
             what = "peer" if spec.peer else "ira.representation=infonce"
             raise ConfigError(f"agent.backend=native does not implement {what}: set "
                               "--config.agent.backend=torch")
+    if config.agent.precision == "bf16" and spec.learner != "td3":
+        raise ConfigError(f"agent.precision=bf16 is the native TD3-family update's, not "
+                          f"{config.algorithm}'s: set --config.agent.precision=fp32")
     if config.agent.precision == "bf16":
         _check_bf16(config)
     if spec.learner != "ppo" and config.start_steps >= config.num_steps:
@@ -285,6 +312,53 @@ def _validate_sac(config: config_dict.ConfigDict) -> None:
     if not s.log_std_min < s.log_std_max:
         raise ConfigError(f"sac.log_std_min ({s.log_std_min}) must be below sac.log_std_max "
                           f"({s.log_std_max}): set --config.sac.log_std_min")
+
+
+def _validate_mbpo(config: config_dict.ConfigDict) -> None:
+    m = config.mbpo
+    if config.env.domain == "lqr":
+        raise ConfigError("mbpo's model rollouts have no termination function, and lqr is the "
+                          "one suite domain whose episodes terminate: pick another "
+                          "--config.env.domain")
+    if m.num_elites > m.ensemble_size:
+        raise ConfigError(f"mbpo.num_elites ({m.num_elites}) must not exceed "
+                          f"mbpo.ensemble_size ({m.ensemble_size}): set --config.mbpo.num_elites")
+    if not all(isinstance(h, int) and h > 0 for h in m.model_hidden):
+        raise ConfigError(f"mbpo.model_hidden must be positive layer widths, got "
+                          f"{m.model_hidden}: e.g. --config.mbpo.model_hidden='(200,200,200,200)'")
+    decays = m.model_weight_decay
+    if len(decays) != len(m.model_hidden) + 1 or any(d < 0 for d in decays):
+        raise ConfigError(f"mbpo.model_weight_decay needs one rate >= 0 per layer (the "
+                          f"{len(m.model_hidden)} hidden and the output: "
+                          f"{len(m.model_hidden) + 1}), got {decays}: set "
+                          "--config.mbpo.model_weight_decay")
+    if not 0.0 < m.holdout_ratio < 1.0:
+        raise ConfigError(f"mbpo.holdout_ratio must be in (0, 1), got {m.holdout_ratio}: set "
+                          "--config.mbpo.holdout_ratio")
+    first = config.start_steps + 1  # transitions at the first fit
+    held = min(int(first * m.holdout_ratio), m.max_holdout)
+    if held < 1 or first - held < 1:
+        raise ConfigError(f"the first model fit (after start_steps={config.start_steps}) "
+                          f"would hold out {held} of {first} transitions: raise "
+                          "--config.start_steps or set --config.mbpo.holdout_ratio")
+    if m.model_max_epochs is not None and m.model_max_epochs < 1:
+        raise ConfigError(f"mbpo.model_max_epochs must be >= 1 (or None: early stopping "
+                          f"alone), got {m.model_max_epochs}: set --config.mbpo.model_max_epochs")
+    schedule = m.rollout_schedule
+    if (len(schedule) != 4 or not all(isinstance(v, int) for v in schedule)
+            or not 0 <= schedule[0] < schedule[1] or min(schedule[2:]) < 1):
+        raise ConfigError(f"mbpo.rollout_schedule is (min_epoch, max_epoch, min_length, "
+                          f"max_length), integers with 0 <= min_epoch < max_epoch and lengths "
+                          f">= 1, got {schedule}: e.g. --config.mbpo.rollout_schedule="
+                          "'(20,150,1,1)'")
+    if not 0.0 <= m.real_ratio <= 1.0:
+        raise ConfigError(f"mbpo.real_ratio must be in [0, 1], got {m.real_ratio}: set "
+                          "--config.mbpo.real_ratio")
+    per_epoch = m.rollout_batch_size * m.epoch_length / m.model_train_freq  # as ira.mbpo
+    if m.model_retain_epochs * int(min(schedule[2:]) * per_epoch) < 1:
+        raise ConfigError("mbpo's model buffer would hold no transition (rollout_batch_size "
+                          "x epoch_length / model_train_freq x model_retain_epochs < 1): "
+                          "raise --config.mbpo.rollout_batch_size")
 
 
 def _validate_ppo(config: config_dict.ConfigDict) -> None:

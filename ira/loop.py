@@ -91,7 +91,7 @@ class Trainer:
     def _build_learner(self, obs_dim: int, act_dim: int) -> None:
         """The replay buffer, IRA's action buffer and index, and the off-policy learner
         (`Agent` for the TD3 family, `SACAgent` for SAC, `ALHAgent` for ALH;
-        `ira.ppo.PPOTrainer` overrides it)."""
+        `ira.ppo.PPOTrainer` and `ira.mbpo.MBPOTrainer` override it)."""
         config, seed, device = self.config, self.seed, self.device
         self.replay = ReplayBuffer(config.agent.replay_size, obs_dim, act_dim, seed + 2)
         self.action_buffer = index = None
@@ -162,12 +162,15 @@ class Trainer:
             return
         for _ in range(c.updates_per_step):
             want = (self.agent.num_updates + 1) % c.log_every == 0
-            metrics = self.agent.update(self.replay.sample(c.agent.batch_size, self.device),
-                                        want)
+            metrics = self.agent.update(self._sample_batch(), want)
             if metrics is not None:
                 self._log_train(metrics)
             faults.kill_if("update")
             faults.signal_if("update")
+
+    def _sample_batch(self):
+        """The minibatch of one update (MBPO's trainer mixes in model data)."""
+        return self.replay.sample(self.config.agent.batch_size, self.device)
 
     def _choose_action(self, obs: np.ndarray) -> np.ndarray:
         """Uniform random for the first `start_steps` steps, then the learner's exploration."""
@@ -381,11 +384,17 @@ class Trainer:
 
 
 def trainer_class(config) -> type[Trainer]:
-    """The Trainer for the config's algorithm: this module's off-policy loop, or PPO's."""
-    if configlib.spec_of(config).learner == "ppo":
+    """The Trainer for the config's algorithm: this module's off-policy loop, PPO's or
+    MBPO's."""
+    learner = configlib.spec_of(config).learner
+    if learner == "ppo":
         from ira.ppo import PPOTrainer
 
         return PPOTrainer
+    if learner == "mbpo":
+        from ira.mbpo import MBPOTrainer
+
+        return MBPOTrainer
     return Trainer
 
 

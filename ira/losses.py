@@ -3,8 +3,10 @@
 Equation numbers refer to `shared/paper/ira_paper.tex` (IRA); TD3 and DDPG follow
 Fujimoto et al. (2018); SAC's to Haarnoja et al., "Soft Actor-Critic Algorithms and
 Applications" (arXiv:1812.05905); PPO's to Schulman et al., "Proximal Policy Optimization
-Algorithms" (arXiv:1707.06347). Shapes: B batch, E critics, A action dims, H feature width,
-K neighbours, T rollout steps.
+Algorithms" (arXiv:1707.06347); the dynamics model's to MBPO (Janner et al. 2019, "When to
+Trust Your Model", arXiv:1906.08253), which takes its probabilistic ensemble from PETS (Chua
+et al. 2018, arXiv:1805.12114). Shapes: B batch, E critics (or ensemble members), A action
+dims, H feature width, K neighbours, T rollout steps, D the model's output dims.
 """
 
 from __future__ import annotations
@@ -310,3 +312,48 @@ def gae(reward: torch.Tensor, discount: torch.Tensor, last: torch.Tensor,
         out[t] = running
     adv = torch.tensor(out, dtype=torch.float32, device=value.device)
     return adv, adv + value
+
+
+# ---------------------------------------------------------------- MBPO's dynamics model
+def soft_bounded_log_var(raw: torch.Tensor, min_log_var: torch.Tensor,
+                         max_log_var: torch.Tensor) -> torch.Tensor:
+    """PETS' soft bounds on a predicted log-variance (as its code and MBPO's bnn.py do it):
+    v = max - softplus(max - raw), then min + softplus(v - min).
+
+    raw: [..., D]; min_log_var, max_log_var: [D] (learnt, so the gradient reaches them).
+    The result lies in (min, max + softplus(min - max)]: the second softplus can lift a value
+    just below max by at most log(1 + exp(min - max)) (2.8e-5 at the initial -10 and 0.5).
+    """
+    v = max_log_var - F.softplus(max_log_var - raw)
+    return min_log_var + F.softplus(v - min_log_var)
+
+
+def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor
+                 ) -> torch.Tensor:
+    """Each member's Gaussian negative log-likelihood of `target`, as MBPO's (and PETS')
+    training loss: mean over rows and dims of (mean - y)^2 exp(-log_var) + log_var, which is
+    2 x the NLL per dimension minus log(2 pi) (PETS Sec. 4.1, loss_Gauss, per row and dim).
+
+    mean, log_var: [E, B, D]; target: [E, B, D] or [B, D] (shared). Returns [E].
+    """
+    return ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean(dim=(1, 2))
+
+
+def ensemble_mse(mean: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Each member's mean squared error, mean over rows and dims (MBPO's held-out score for
+    early stopping and elites): mean [E, B, D], target [E, B, D] or [B, D] -> [E]."""
+    return (mean - target).pow(2).mean(dim=(1, 2))
+
+
+def log_var_bound_penalty(min_log_var: torch.Tensor, max_log_var: torch.Tensor,
+                          coef: float) -> torch.Tensor:
+    """coef * (sum max_log_var - sum min_log_var): pulls the learnt bounds together so that
+    they stay tight (PETS, MBPO's bnn.py with coef 0.01). [D], [D] -> 0-d."""
+    return coef * (max_log_var.sum() - min_log_var.sum())
+
+
+def weight_decay_penalty(weights: list[torch.Tensor], decays: tuple[float, ...]
+                         ) -> torch.Tensor:
+    """sum_l decay_l * ||W_l||^2 / 2 over the layers' weights (not biases): MBPO's L2 terms
+    (TensorFlow's l2_loss), added to the loss, one rate per layer. -> 0-d."""
+    return sum(d * w.pow(2).sum() / 2 for w, d in zip(weights, decays))

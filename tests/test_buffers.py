@@ -96,3 +96,26 @@ def test_action_buffer_state_round_trip():
     assert torch.equal(other.actions, buf.actions) and other.ptr == buf.ptr
     with pytest.raises(ValueError):
         ActionBuffer(5, 2).load_state_dict(buf.state_dict())
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(1, 25), min_size=1, max_size=6), st.integers(1, 30))
+def test_replay_add_batch_equals_one_add_per_row_and_resize_keeps_the_newest(sizes, new_cap):
+    one, many = ReplayBuffer(10, 3, 2, seed=0), ReplayBuffer(10, 3, 2, seed=0)
+    i = 0
+    for m in sizes:
+        rows = torch.arange(i, i + m, dtype=torch.float32)
+        obs, act = rows[:, None].expand(-1, 3), -rows[:, None].expand(-1, 2)
+        many.add_batch(obs, act, rows, torch.ones(m), obs + 0.5)
+        for r in range(m):
+            one.add(obs[r].numpy(), act[r].numpy(), float(rows[r]), 1.0, obs[r].numpy() + 0.5)
+        i += m
+    assert (many.ptr, many.size) == (one.ptr, one.size)
+    for name in ("obs", "action", "reward", "discount", "next_obs"):
+        assert torch.equal(getattr(many, name), getattr(one, name)), name
+    newest = many.reward[many.time_order()].tolist()
+    assert newest == list(range(i - many.size, i))  # oldest first
+    many.resize(new_cap)
+    assert many.capacity == new_cap and many.reward[:many.size].tolist() == newest[-new_cap:]
+    many.add_batch(obs[:1], act[:1], torch.tensor([99.0]), torch.ones(1), obs[:1])
+    assert many.reward[many.time_order()].tolist()[-1] == 99.0  # appended after them

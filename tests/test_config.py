@@ -74,10 +74,10 @@ def test_other_learners_fields_are_not_checked_and_ppo_ignores_start_steps():
     assert ppo.ppo.anneal_steps == ppo.num_steps
 
 
-def test_added_keys_list_every_sac_and_ppo_field_with_its_default():
+def test_added_keys_list_every_sac_ppo_and_mbpo_field_with_its_default():
     """Runs started before these groups resume: their configs read as having the defaults."""
     default = base.get_config()
-    for group in ("sac", "ppo"):
+    for group in ("sac", "ppo", "mbpo"):
         for path in configlib.leaf_paths(default[group], group + "."):
             value = configlib.get(default, path)
             value = list(value) if isinstance(value, tuple) else value
@@ -116,8 +116,11 @@ def test_every_config_field_is_read_by_the_code(tmp_path):
     from ira.loop import trainer_class
 
     seen: set[str] = set()
-    small_rollouts = {"ppo.rollout_steps": 50, "ppo.minibatches": 5}
-    for algorithm in ("td3", "peer", "ira", "alh", "sac", "ppo"):
+    small_rollouts = {"ppo.rollout_steps": 50, "ppo.minibatches": 5,
+                      "mbpo.ensemble_size": 2, "mbpo.num_elites": 1,
+                      "mbpo.model_hidden": (8,), "mbpo.model_weight_decay": (0.0, 0.0),
+                      "mbpo.model_max_epochs": 2, "mbpo.rollout_batch_size": 10}
+    for algorithm in ("td3", "peer", "ira", "alh", "sac", "ppo", "mbpo"):
         cfg = configlib.resolve(tiny_config(algorithm, num_steps=150, eval_every=150,
                                             **small_rollouts))
         rec = configlib.AccessRecorder(cfg, seen=seen)

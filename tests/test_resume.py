@@ -14,9 +14,19 @@ import torch
 from .helpers import ROOT, flag_overrides, run_binary
 
 # Per algorithm: (budget, extra flags). PPO learns from rollouts of 64 steps, so its
-# checkpoints (every 100 steps, at episode ends) hold a partial rollout.
+# checkpoints (every 100 steps, at episode ends) hold a partial rollout. MBPO: a tiny
+# ensemble refit every 50 steps (at steps 101, 151, ...: checkpoints fall between fits),
+# two updates per step, and a rollout schedule whose length (1 -> 3) and model buffer grow
+# over the run.
+MBPO_FLAGS = ["--config.mbpo.ensemble_size=3", "--config.mbpo.num_elites=2",
+              "--config.mbpo.model_hidden=(16,16,)", "--config.mbpo.model_weight_decay=(0,0,0,)",
+              "--config.mbpo.model_batch_size=32", "--config.mbpo.model_max_epochs=5",
+              "--config.mbpo.rollout_batch_size=16", "--config.mbpo.model_train_freq=50",
+              "--config.mbpo.epoch_length=50", "--config.mbpo.rollout_schedule=(0,3,1,3,)",
+              "--config.updates_per_step=2"]
 CASES = {"ira": (600, []), "sac": (300, []),
-         "ppo": (300, ["--config.ppo.rollout_steps=64", "--config.ppo.minibatches=4"])}
+         "ppo": (300, ["--config.ppo.rollout_steps=64", "--config.ppo.minibatches=4"]),
+         "mbpo": (300, MBPO_FLAGS)}
 
 
 def args_for(algorithm):
@@ -36,8 +46,8 @@ def evals(workdir):
 def metric_rows(workdir):
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
         rows = [json.loads(line) for line in f]
-    return [{k: v for k, v in r.items() if k not in ("wall", "perf/updates_per_s")}
-            for r in rows]
+    return [{k: v for k, v in r.items() if k != "wall" and not k.startswith("perf/")}
+            for r in rows]  # (timings differ between runs)
 
 
 def final_agent(workdir):
@@ -114,12 +124,13 @@ def test_killed_and_resumed_run_is_bit_identical(tmp_path, references, algorithm
         proc.send_signal(signal.SIGKILL)
         proc.communicate()
     else:  # (the random kill once is enough) 3: Ctrl-C mid-episode, inside an update
-        at = {"sac": 37, "ppo": 5}[algorithm]  # SAC: step 237; PPO: the update at step 256
+        # SAC: step 237; PPO: the update at step 256; MBPO (2 per step): step 237
+        at = {"sac": 37, "ppo": 5, "mbpo": 73}[algorithm]
         p = run_binary([*args, f"--workdir={killed}"], env={"IRA_FAULT": f"sigint_update:{at}"})
         assert p.returncode == 130, p.stderr[-2000:]
         state = torch.load(os.path.join(killed, "checkpoint.pt"), weights_only=True)
-        assert state["mid_episode"] and state["run"]["step"] == {"sac": 237, "ppo": 256}[
-            algorithm]
+        assert state["mid_episode"] and state["run"]["step"] == {
+            "sac": 237, "ppo": 256, "mbpo": 237}[algorithm]
     # 4: the last resume runs to the end.
     p = run_binary([*args, f"--workdir={killed}"])
     assert p.returncode == 0, p.stderr[-2000:]
@@ -129,12 +140,19 @@ def test_killed_and_resumed_run_is_bit_identical(tmp_path, references, algorithm
     assert {"sac": {"train/alpha", "train/entropy", "train/q1", "train/temperature_loss"},
             "ppo": {"train/value_loss", "train/policy_loss", "train/clip_fraction",
                     "train/approx_kl", "train/explained_variance", "train/entropy"},
-            "ira": {"train/gag_loss", "ira/opt_is_nearest"}}[algorithm] <= logged
+            "ira": {"train/gag_loss", "ira/opt_is_nearest"},
+            "mbpo": {"train/alpha", "train/entropy", "mbpo/holdout_mse", "mbpo/holdout_nll",
+                     "mbpo/train_mse", "mbpo/elite_0", "mbpo/rollout_length",
+                     "mbpo/model_buffer_size", "mbpo/model_reward_mean"}}[algorithm] <= logged
     with open(os.path.join(ref, "evals.jsonl")) as f:
         assert all("eval/q_mean" in json.loads(line) for line in f)  # Q, or V for PPO
     if algorithm == "ppo":  # the boundary checkpoints fell inside rollouts
         state = torch.load(os.path.join(ref, "checkpoint.prev.pt"), weights_only=True)
         assert 0 < state["agent"]["rollout"]["size"] < 64
+    if algorithm == "mbpo":  # the schedule grew the rollouts: 16 x 3 x 3 transitions kept
+        lengths = [r["mbpo/rollout_length"] for r in metric_rows(ref) if "mbpo/rollout_length" in r]
+        assert lengths == [1, 1, 2, 3]  # fits at steps 101, 151, 201, 251 (epochs 0-3)
+        assert final_agent(ref)["model_buffer"]["capacity"] == 16 * 3 * 1
 
 
 def stopped_line(proc):

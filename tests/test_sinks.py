@@ -210,7 +210,7 @@ def test_blueprint_opens_on_the_whole_run(run):
     plots = [p for p, k in kind.items() if k == "TimeSeries"]
     from ira.sinks.rerun_sink import TRAINING
 
-    assert len(plots) == len(TRAINING) + 3 + 4  # Training (8), Evaluation, one per probe
+    assert len(plots) == len(TRAINING) + 3 + 4  # Training (9), Evaluation, one per probe
     for p in plots:
         assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
         legend = comps[f"{p}/PlotLegend"]  # in a corner the data leaves free, or hidden

@@ -105,12 +105,12 @@ TRAINING = (
                                    ("train/actor_q_loss", "-Q"), ("train/gag_loss", "GAG"),
                                    ("train/policy_loss", "PPO policy loss")),
          legend="LeftBottom"),
-    Plot("Policy (SAC, PPO): entropy, temperature, KL", (
+    Plot("Policy (SAC, MBPO, PPO): entropy, temperature, KL", (
         ("train/entropy", "entropy"), ("train/alpha", "SAC temperature"),
         ("train/temperature_loss", "SAC temperature loss"),
         ("train/approx_kl", "PPO approx. KL"), ("train/clip_fraction", "PPO clip fraction"),
         ("train/explained_variance", "PPO explained variance")), legend="LeftTop",
-         only=("sac", "ppo")),
+         only=("sac", "mbpo", "ppo")),
     Plot("Q means", (("train/q1", "Q1 (batch)"), ("train/q2", "Q2 (batch)"),
                      ("train/target_q", "TD target"), ("eval/q_mean", "eval min-Q"),
                      ("eval/mc_return_mean", "eval MC return"),
@@ -120,6 +120,7 @@ TRAINING = (
         ("eval/overestimation", "over the whole episode")), legend="RightTop"),
     Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop"),
     Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop"),
+    Plot("MBPO: dynamics model and rollouts", (), extra="mbpo/", legend="RightTop"),
 )
 EVALUATION = (
     Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend="LeftTop"),
