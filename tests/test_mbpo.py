@@ -316,8 +316,6 @@ def test_agent_state_round_trip_continues_identically():
 
 # ------------------------------------------------------------------ config
 @pytest.mark.parametrize("path,value,match", [
-    ("agent.backend", "native", "native implements the TD3-family and SAC updates, not mbpo"),
-    ("agent.precision", "bf16", "the native TD3-family and SAC updates', not mbpo"),
     ("mbpo.num_elites", 9, "must not exceed mbpo.ensemble_size"),
     ("mbpo.ensemble_size", 0, "mbpo.ensemble_size must be positive"),
     ("mbpo.model_weight_decay", (1e-4, 1e-4), "one rate >= 0 per layer"),
@@ -367,3 +365,24 @@ def test_rigged_members_are_what_the_rollout_tests_assume():
                               torch.randn(4, 1 + OBS))
     assert np.allclose(r.numpy(), [0, 1, 2, 3], atol=1e-3)
     assert np.allclose(nxt.numpy(), np.repeat([[0], [1], [2], [3]], OBS, axis=1), atol=1e-3)
+
+
+def test_the_native_sac_update_runs_mbpos_mixed_batches_as_the_torch_one():
+    """agent.backend=native: MBPO's SAC updates (12 real + 244 model rows at the default
+    batch) through ira/_update.c track the PyTorch ones from the same state."""
+    overrides = {"mbpo.model_max_epochs": 2, "agent.batch_size": 64}
+    replays = [filled_replay(200), filled_replay(200)]  # the same rows and sampling stream
+    agents = [MBPOAgent(small_config(**overrides, **{"agent.backend": b}), OBS, ACT, seed=1)
+              for b in ("torch", "native")]
+    for a, replay in zip(agents, replays):
+        a.refresh(replay, epoch=0)
+    assert torch.equal(agents[0].model_buffer.obs, agents[1].model_buffer.obs)
+    for _ in range(5):
+        got = [a.update(a.training_batch(r, 64), want_metrics=True)
+               for a, r in zip(agents, replays)]
+        for key, want in got[0].items():
+            assert got[1][key].item() == pytest.approx(want.item(), rel=1e-3, abs=1e-5), key
+    assert agents[1]._native is not None and agents[0]._native is None
+    moved = (agents[0].actor_flat - MBPOAgent(small_config(**overrides), OBS, ACT,
+                                              seed=1).actor_flat).abs().max()
+    assert (agents[0].actor_flat - agents[1].actor_flat).abs().max() < 1e-2 * moved
