@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Copies the bf16 grid's runs (and the native fp32 TD3 control) into results/bf16-250k/runs,
+# adds the fp32 runs of results/study-250k/ they are compared with, and rebuilds the report
+# (from the repository root). Checkpoints and recordings stay in runs/bf16.
+set -euo pipefail
+out=results/bf16-250k
+tools/collect.sh "$out" runs/bf16
+for t in cheetah-run walker-walk; do
+  for m in td3 ira; do
+    mkdir -p "$out/runs/$t"
+    rm -rf "$out/runs/$t/$m"
+    cp -r "results/study-250k/runs/$t/$m" "$out/runs/$t/$m"
+  done
+done
+.venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
+  --min_frames 250000

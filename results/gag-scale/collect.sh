@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Copies issue 16's runs into results/gag-scale/runs, adds the cheetah-run runs they are
+# compared with (the paper's GAG in bf16 from results/bf16-250k, the fp32 study and its
+# one-seed ablations), and rebuilds the report (from the repository root).
+set -euo pipefail
+out=results/gag-scale
+tools/collect.sh "$out" runs/gag
+src=results/study-250k/runs/cheetah-run
+mkdir -p "$out/runs/cheetah-run"
+for m in ira td3 td3-d1 ira-nogag; do
+  rm -rf "$out/runs/cheetah-run/$m"
+  cp -r "$src/$m" "$out/runs/cheetah-run/$m"
+done
+rm -rf "$out/runs/cheetah-run/ira-bf16"
+cp -r results/bf16-250k/runs/cheetah-run/ira-bf16 "$out/runs/cheetah-run/ira-bf16"
+.venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
+  --min_frames 250000
