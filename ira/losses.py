@@ -81,6 +81,10 @@ def gag_grad_scale(dq_da: torch.Tensor, action: torch.Tensor, anchor: torch.Tens
 
     dq_da: [B, A], dQ_1(s, a)/da at a = pi(s); action, anchor: [B, A]. Returns a detached
     0-d tensor (0 when pi(s) = a_opt everywhere, where GAG has no gradient anyway).
+
+    Unstable as a training objective: c grows without bound as pi(s) approaches a_opt, so
+    the pull never weakens; on cheetah-run the policy locked onto a corner of the action
+    box within ~10k updates (results/gag-scale/README.md).
     """
     g_q = dq_da.detach().norm(dim=-1).mean()
     g_gag = gag_grad(action, anchor, reduction).norm(dim=-1).mean()
