@@ -88,9 +88,8 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.ira.gag_reduction = "sum"  # sum: ||pi - a_opt||^2 (paper); mean: over dims (authors)
     # How GAG is weighed against the Q term (WORKSPACE.md, "GAG and the reward scale"):
     # none: -Q1 + mu GAG (the paper; GAG's pull relative to the policy gradient then shrinks
-    # as rewards grow); q: -Q1 / mean|Q1| + mu GAG (TD3+BC's normalisation); grad: -Q1 +
-    # mu c GAG, c = mean ||dQ1/da|| / mean ||dGAG/da|| on the batch (mu is GAG's pull in
-    # units of the policy gradient's).
+    # as rewards grow); q: -Q1 / mean|Q1| + mu GAG (TD3+BC's normalisation); grad:
+    # -Q1 / mean ||dQ1/da|| + mu GAG (the policy gradient's pull normalised to ~1 per state).
     c.ira.gag_scale = "none"
     c.ira.warmup_updates = 0  # updates before RDE/GAG switch on (authors' code: 4000)
     c.ira.buffer_fill = "env"  # env: actions taken (paper); minibatch: batch actions (authors)

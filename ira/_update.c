@@ -40,7 +40,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define UPD_ABI 4
+#define UPD_ABI 5
 #define MAXL 8
 
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
@@ -116,7 +116,7 @@ typedef struct {  /* one update */
     int32_t rde;                      /* 0: none; 1: at (s, pi(s)) (Eq. 9); 2: at the replayed (s, a) */
     float alpha, mu;
     int32_t gag_mean;                 /* 1: GAG averages over action dimensions too */
-    int32_t gag_scale;                /* 0: none (mu alone); 1: "q"; 2: "grad" (ira.gag_scale) */
+    int32_t gag_scale;                /* the Q term's weight: 0 none (1); 1 "q"; 2 "grad" */
     const float *neighbours;          /* [B, K, A] */
     float *target_q;                  /* out [B, K] (rank) */
     int64_t *opt, *sub;               /* out [B] (rank) */
@@ -729,45 +729,43 @@ int upd_update(const upd_net *n, const upd_call *c) {
          n->bf16 ? n->c_flat_h : NULL);
     if (!c->update_actor) return 0;
 
-    /* ---- actor step: -w_q mean_b Q1(s, pi(s)) (Eq. 2) + w_g E_s ||pi(s) - a_opt||^2
-     * (Eq. 12). The paper: w_q = 1, w_g = mu. ira.gag_scale "q": w_q = 1 / mean_b |Q1|
-     * (TD3+BC's normalisation); "grad": w_g = mu mean_b ||dQ1/da|| / mean_b ||dGAG_b/da||
-     * (losses.q_scale and losses.gag_grad_scale compute the same in PyTorch). */
+    /* ---- actor step: -w_q mean_b Q1(s, pi(s)) (Eq. 2) + mu E_s ||pi(s) - a_opt||^2
+     * (Eq. 12). The paper: w_q = 1. ira.gag_scale "q": w_q = 1 / mean_b |Q1| (TD3+BC's
+     * normalisation); "grad": w_q = 1 / mean_b ||dQ1/da|| (losses.q_scale and
+     * losses.q_grad_scale compute the same in PyTorch). */
     const float *obs = staged(n, wk.obs, c->obs, (int64_t)B * O);
     part = PART_POLICY;
     if (!c->guided) actor_forward(n, n->aw, n->ab, obs, wk.aact);
     part = PART_Q1;
     concat(n, wk.x, c->obs, O, pi, A, B);
     const float *q1 = critic_forward(n, n->cw, n->cb, 0, wk.x, B, wk.cact);
-    const int scale = c->gag_scale;  /* "q" scales the Q term guided or not, as agent.py */
+    const int scale = c->gag_scale;  /* applies guided or not, as agent.py */
     double q1sum = 0.0, q1abs = 0.0;
     for (int r = 0; r < B; r++) { q1sum += q1[r]; q1abs += fabs((double)q1[r]); }
-    const float w_q = scale == 1 ? (float)(1.0 / fmax(q1abs / B, 1e-6)) : 1.0f;
+    float w_q = scale == 1 ? (float)(1.0 / fmax(q1abs / B, 1e-6)) : 1.0f;
     for (int r = 0; r < B; r++) dq[r] = -w_q / (float)B;
     float *dx = wk.x_next;  /* (s', a') is done with: d loss / d (s, pi(s)) [B, I] */
     part = PART_Q1_BWD;
     critic_backward(n, n->cw, 0, wk.x, B, wk.cact, dq, NULL, NULL, dx, NULL, 0, 0, wk.g0, wk.g1);
     for (int r = 0; r < B; r++)
         for (int j = 0; j < A; j++) wk.dpi[r * A + j] = dx[(int64_t)r * I + O + j];
+    if (scale == 2) {  /* dQ1/da_b = -B dpi_b here (w_q = 1 so far) */
+        double gq = 0.0;
+        for (int r = 0; r < B; r++) {
+            double nq = 0.0;
+            for (int j = 0; j < A; j++) {
+                const double d = (double)B * wk.dpi[r * A + j];
+                nq += d * d;
+            }
+            gq += sqrt(nq);
+        }
+        w_q = (float)(1.0 / fmax(gq / B, 1e-12));
+        for (int i = 0; i < B * A; i++) wk.dpi[i] *= w_q;
+    }
     double gag = 0.0;
-    float w_g = c->guided ? c->mu : 0.0f;
+    const float w_g = c->guided ? c->mu : 0.0f;
     if (c->guided) {
         const float per = c->gag_mean ? (float)(B * A) : (float)B;
-        if (scale == 2) {  /* dQ1/da_b = -B dpi_b (w_q = 1); dGAG_b/da = 2 (pi - a_opt) B / per */
-            double gq = 0.0, gg = 0.0;
-            for (int r = 0; r < B; r++) {
-                double nq = 0.0, ng = 0.0;
-                for (int j = 0; j < A; j++) {
-                    const double dqa = -(double)B * wk.dpi[r * A + j];
-                    const double dga = 2.0 * ((double)pi[r * A + j] - c->a_opt[r * A + j]) * B / per;
-                    nq += dqa * dqa;
-                    ng += dga * dga;
-                }
-                gq += sqrt(nq);
-                gg += sqrt(ng);
-            }
-            w_g = gg / B > 1e-12 ? (float)(c->mu * gq / gg) : 0.0f;
-        }
         for (int i = 0; i < B * A; i++) {
             const float diff = pi[i] - c->a_opt[i];
             gag += (double)diff * diff;

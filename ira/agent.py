@@ -185,15 +185,14 @@ class Agent:
         q_weight, gag_weight, dq_da = 1.0, mu, None
         if update_actor:
             q1 = self.critic.q1(obs, pi)
+            if self.gag_scale == "grad" or (guided and want_metrics):
+                dq_da = self._dq_da(obs, pi)
             if self.gag_scale == "q":
                 q_weight = losses.q_scale(q1)
+            elif self.gag_scale == "grad":
+                q_weight = losses.q_grad_scale(dq_da)
             actor_loss = losses.actor_q_loss(q1, q_weight)
             if guided:
-                if self.gag_scale == "grad" or want_metrics:
-                    dq_da = self._dq_da(obs, pi)
-                if self.gag_scale == "grad":
-                    gag_weight = mu * losses.gag_grad_scale(dq_da, pi, retrieved["a_opt"],
-                                                            self.gag_reduction)
                 gag = losses.gag_penalty(pi, retrieved["a_opt"], gag_weight,
                                          self.gag_reduction)
                 actor_loss = actor_loss + gag
@@ -230,7 +229,7 @@ class Agent:
                 m.update(self._retrieval_metrics(pi.detach(), retrieved["distances"],
                                                  retrieved["a_opt"], retrieved.get("target_q"),
                                                  retrieved.get("opt")))
-            if dq_da is not None:
+            if dq_da is not None and retrieved is not None:
                 m.update(self._gag_metrics(obs, pi.detach(), retrieved["a_opt"], dq_da,
                                            gag_weight, q_weight, retrieved.get("target_q")))
         return m
@@ -250,7 +249,8 @@ class Agent:
         obs [B, O], pi, a_opt, dq_da [B, A], target_q [B, K] (None without ranking)."""
         d = losses.gag_diagnostics(dq_da, pi, a_opt, gag_weight, q_weight, self.gag_reduction)
         m = {"ira/gag_grad_ratio": d["grad_ratio"], "ira/gag_cosine": d["cosine"],
-             "ira/gag_weight": torch.as_tensor(gag_weight, dtype=torch.float32).detach()}
+             "ira/gag_weight": torch.as_tensor(gag_weight, dtype=torch.float32).detach(),
+             "ira/q_weight": torch.as_tensor(q_weight, dtype=torch.float32).detach()}
         if target_q is not None:
             q_pi = self.critic_target(obs, pi).min(dim=0).values
             m["ira/opt_gain"] = (target_q.max(dim=1).values - q_pi).mean()

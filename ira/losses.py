@@ -73,22 +73,18 @@ def gag_grad(action: torch.Tensor, anchor: torch.Tensor, reduction: str = "sum"
     return g if reduction == "sum" else g / action.shape[-1]
 
 
-def gag_grad_scale(dq_da: torch.Tensor, action: torch.Tensor, anchor: torch.Tensor,
-                   reduction: str = "sum", eps: float = 1e-12) -> torch.Tensor:
-    """The gradient-matched form of the scale-free GAG (`ira.gag_scale = "grad"`): the
-    constant c that makes mu * c * GAG pull pi(s) with mu times the policy gradient's force,
-    on average over the batch: c = mean_b ||dQ_1/da|| / mean_b ||d GAG_b / da||.
+def q_grad_scale(dq_da: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """The gradient-normalised form of the scale-free GAG (`ira.gag_scale = "grad"`):
+    1 / mean_b ||dQ_1(s, a)/da|| at a = pi(s), detached, the Q term's weight. With it the
+    policy gradient pulls each state's action with a force of ~1 whatever the reward scale,
+    and GAG stays mu ||pi(s) - a_opt||^2, whose pull vanishes at a_opt; mu is then GAG's
+    strength relative to a unit policy gradient: their per-state ratio is about
+    mu * 2 ||pi(s) - a_opt||. (Scaling GAG instead, to match the policy gradient's mean norm,
+    diverges as pi(s) reaches a_opt: results/gag-scale/README.md.)
 
-    dq_da: [B, A], dQ_1(s, a)/da at a = pi(s); action, anchor: [B, A]. Returns a detached
-    0-d tensor (0 when pi(s) = a_opt everywhere, where GAG has no gradient anyway).
-
-    Unstable as a training objective: c grows without bound as pi(s) approaches a_opt, so
-    the pull never weakens; on cheetah-run the policy locked onto a corner of the action
-    box within ~10k updates (results/gag-scale/README.md).
+    dq_da: [B, A] -> a 0-d tensor.
     """
-    g_q = dq_da.detach().norm(dim=-1).mean()
-    g_gag = gag_grad(action, anchor, reduction).norm(dim=-1).mean()
-    return torch.where(g_gag > eps, g_q / g_gag.clamp_min(eps), torch.zeros_like(g_q))
+    return 1.0 / dq_da.detach().norm(dim=-1).mean().clamp_min(eps)
 
 
 def gag_diagnostics(dq_da: torch.Tensor, action: torch.Tensor, anchor: torch.Tensor,
@@ -97,8 +93,8 @@ def gag_diagnostics(dq_da: torch.Tensor, action: torch.Tensor, anchor: torch.Ten
     """How GAG's pull compares with the policy gradient's, per state, as applied.
 
     dq_da: [B, A], dQ_1/da at pi(s); action (pi(s)), anchor (a_opt): [B, A]; `weight` the
-    GAG term's total weight (mu, times c for "grad"); `q_weight` the Q term's (1, or
-    q_scale for "q"). Returns 0-d tensors: `grad_ratio`, the median over states of
+    GAG term's weight (mu); `q_weight` the Q term's (1; `q_scale` for "q", `q_grad_scale`
+    for "grad"). Returns 0-d tensors: `grad_ratio`, the median over states of
     ||weight * dGAG/da|| / ||q_weight * dQ/da||; `cosine`, the mean over states of the cosine
     between the Q-ascent direction dQ/da and GAG's descent direction (a_opt - pi(s)).
     """

@@ -45,7 +45,7 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 4  # must match UPD_ABI in _update.c
+_ABI = 5  # must match UPD_ABI in _update.c
 _MAXL = 8
 # metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
 # M_ALPHA, M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss,

@@ -103,10 +103,10 @@ def reference_step(cfg, nets, opts, b, noise, buf, it):
         q1 = critics[0](torch.cat([b.obs, pi], 1)).squeeze(-1)
         scale = cfg.ira.gag_scale
         q_term = -q1.mean() / (q1.detach().abs().mean() if scale == "q" else 1.0)
-        if scale == "grad":  # mu in units of the policy gradient: mean-norm ratio
+        if scale == "grad":  # the Q term over the mean norm of dQ1/da
             a = pi.detach().requires_grad_(True)
             dq = torch.autograd.grad(critics[0](torch.cat([b.obs, a], 1)).sum(), a)[0]
-            mu = mu * dq.norm(dim=1).mean() / (2 * (pi - a_opt)).detach().norm(dim=1).mean()
+            q_term = -q1.mean() / dq.norm(dim=1).mean()
         a_loss = q_term + mu * (pi - a_opt).pow(2).sum(-1).mean()  # Eq. 12
         a_opt_.zero_grad()
         a_loss.backward()

@@ -75,14 +75,11 @@ def test_q_scale_and_scaled_actor_loss():
     assert losses.actor_q_loss(q1).item() == pytest.approx(-4.0 / 3)
 
 
-def test_gag_grad_scale_and_diagnostics_hand_values():
+def test_q_grad_scale_and_diagnostics_hand_values():
     pi, a_opt = T([[1.0, 0.0], [0.0, 0.0]]), T([[0.0, 0.0], [0.0, 1.0]])
     dq = T([[3.0, 4.0], [0.0, -2.0]])  # norms 5 and 2 -> mean 3.5
-    # dGAG/da = 2 (pi - a_opt) = [2, 0], [0, -2]: norms 2, 2 -> mean 2 (sum form)
-    assert losses.gag_grad_scale(dq, pi, a_opt, "sum").item() == pytest.approx(1.75)
-    # the mean form divides the gradient by A = 2: mean norm 1
-    assert losses.gag_grad_scale(dq, pi, a_opt, "mean").item() == pytest.approx(3.5)
-    assert losses.gag_grad_scale(dq, pi, pi, "sum").item() == 0.0  # pi = a_opt: no pull
+    assert losses.q_grad_scale(dq).item() == pytest.approx(1 / 3.5)
+    assert losses.q_grad_scale(torch.zeros(2, 2)).item() == pytest.approx(1e12)  # clamped
     d = losses.gag_diagnostics(dq, pi, a_opt, weight=0.5, q_weight=1.0, reduction="sum")
     # per-state ratios ||0.5 * 2 (pi - a_opt)|| / ||dq||: 1/5 and 1/2 -> median of two = 0.35
     assert d["grad_ratio"].item() == pytest.approx(0.35)

@@ -655,19 +655,21 @@ def test_bf16_is_refused_at_start_up_on_a_cpu_without_it(tmp_path):
 
 @pytest.mark.parametrize("gag_scale", ["q", "grad"])
 def test_the_scale_free_gag_weights_agree_between_precisions(gag_scale):
-    """ira.gag_scale's weights (computed in float32 after the products) and the actor
-    gradient they shape: bf16 against fp32 from the same state and batches."""
+    """ira.gag_scale's Q-term weight (computed in float32 after the products) and the
+    actor gradient it shapes: bf16 against fp32 from the same state and batches."""
     from .test_native_update import batches, config, make_agent
     ira = {"gag_scale": gag_scale}
     fp32 = make_agent(config(algorithm="ira", ira=ira))
     bf16 = make_agent(config(algorithm="ira", ira=ira, precision="bf16"))
     for b in batches(2, 64, seed=7):
         want, got = fp32.update(b, want_metrics=True), bf16.update(b, want_metrics=True)
-    weight = want["ira/gag_weight"].item()
-    assert weight != pytest.approx(want["train/mu"].item()) or gag_scale == "q"
-    assert got["ira/gag_weight"].item() == pytest.approx(weight, rel=2e-2)
+    weight = want["ira/q_weight"].item()
+    assert weight != pytest.approx(1.0)  # the scaling is on
+    assert got["ira/q_weight"].item() == pytest.approx(weight, rel=2e-2)
+    assert got["ira/gag_weight"].item() == want["ira/gag_weight"].item() == pytest.approx(
+        want["train/mu"].item())
     g32, g16 = fp32._native.actor_grad, bf16._native.actor_grad
     assert torch.nn.functional.cosine_similarity(g32, g16, dim=0) > 0.99
-    if gag_scale == "q":  # the Q term's weight 1 / mean |Q1| shows in the actor loss
-        assert got["train/actor_loss"].item() == pytest.approx(
-            want["train/actor_loss"].item(), rel=2e-2, abs=1e-3)
+    # the Q term's weight shows in the actor loss
+    assert got["train/actor_loss"].item() == pytest.approx(
+        want["train/actor_loss"].item(), rel=2e-2, abs=1e-3)
