@@ -14,6 +14,7 @@ from ira.buffers import Batch
 from ira.sac import SACAgent
 
 from .helpers import flag_overrides, run_binary
+from .test_native_update import record_gradients as _record_gradients
 
 OBS, ACT = 5, 3
 
@@ -49,18 +50,8 @@ def batches(count, size, seed=0):
 
 
 def record_gradients(agent):
-    """Makes the torch agent's optimisers keep each step's gradient: {"critic": [...], ...}."""
-    seen = {"critic": [], "actor": [], "alpha": []}
-    for name in seen:
-        opt = getattr(agent, f"{name}_opt")
-        step = opt.step
-
-        def recording(grad, step=step, name=name):
-            seen[name].append(grad.clone())
-            step(grad)
-
-        opt.step = recording
-    return seen
+    """The torch agent's critic, actor and temperature gradients of each step."""
+    return _record_gradients(agent, ("critic", "actor", "alpha"))
 
 
 def assert_close(got, want, rtol, what):

@@ -50,9 +50,10 @@ def pair(**kw):
     return make_agent(config(backend="torch", **kw)), make_agent(config(backend="native", **kw))
 
 
-def record_gradients(agent):
-    """Makes `agent`'s optimizers keep the gradient of each step: {"critic": [...], ...}."""
-    seen = {"critic": [], "actor": []}
+def record_gradients(agent, names=("critic", "actor")):
+    """Makes `agent`'s optimizers (`<name>_opt`) keep the gradient of each step:
+    {"critic": [...], ...}."""
+    seen = {name: [] for name in names}
     for name in seen:
         opt = getattr(agent, f"{name}_opt")
         step = opt.step

@@ -154,15 +154,21 @@ def test_help_shows_defaults_and_dry_run_shows_thread_settings(tmp_path):
     assert not os.listdir(tmp_path)  # nothing started
 
 
-def test_a_run_locked_by_a_live_process_is_left_alone(tmp_path):
-    workdir = tmp_path / NAMES[0]
-    workdir.mkdir(parents=True)
+def hold_lock(workdir):
+    """A live process holding `workdir`'s run lock (as a training run does); kill it after."""
     holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
                                f"f = open({str(workdir / '.lock')!r}, 'w')\n"
                                "fcntl.flock(f, fcntl.LOCK_EX); print(1, flush=True)\n"
                                "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline() == "1\n"
+    return holder
+
+
+def test_a_run_locked_by_a_live_process_is_left_alone(tmp_path):
+    workdir = tmp_path / NAMES[0]
+    workdir.mkdir(parents=True)
+    holder = hold_lock(workdir)
     try:
-        assert holder.stdout.readline() == "1\n"
         p = run_sweep(f"--root={tmp_path}", *GRID, "--dry_run")
     finally:
         holder.kill()
@@ -332,12 +338,8 @@ def test_a_run_another_sweep_took_after_the_plan_is_skipped(tmp_path, capsys):
             for j in jobs]
     taken = tmp_path / NAMES[0]
     taken.mkdir(parents=True)
-    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
-                               f"f = open({str(taken / '.lock')!r}, 'w')\n"
-                               "fcntl.flock(f, fcntl.LOCK_EX); print(1, flush=True)\n"
-                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    holder = hold_lock(taken)
     try:
-        assert holder.stdout.readline() == "1\n"
         codes = sw.make_backend(a, jobs).run(cmds)
     finally:
         holder.kill()
