@@ -76,11 +76,11 @@ def measure(kind: str, obs: int, act: int, rounds: int) -> dict[str, float]:
 
     out = {"kernel": best(call)}
     noop = ctypes.cast(nat.lib.upd_abi_version, ctypes.c_void_p).value
-    saved = nat.net.sgemm, nat.net.gemm_bf16
-    nat.net.sgemm = noop
+    saved = nat.net.sgemm, nat.net.gemm_bf16, nat.net.amx
+    nat.net.sgemm, nat.net.amx = noop, 0
     nat.net.gemm_bf16 = noop if saved[1] else None
     out["without products"] = best(call)
-    nat.net.sgemm, nat.net.gemm_bf16 = saved
+    nat.net.sgemm, nat.net.gemm_bf16, nat.net.amx = saved
     out["products in order"] = best(replay_in_order)
     out["products each alone"] = 1e3 * min(each_alone() for _ in range(max(3, rounds // 10)))
     out["products"] = len(products)
@@ -92,14 +92,15 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="cheetah", choices=sorted(bench.SIZES))
     p.add_argument("--rounds", type=int, default=60)
+    p.add_argument("--kinds", default="td3_d1_native,td3_d1_bf16mkl,td3_d1_bf16,td3_d1_bf16all,"
+                   "ira_native,ira_bf16mkl,ira_bf16,ira_bf16all")
     a = p.parse_args()
     torch.set_num_threads(1)
     obs, act = bench.SIZES[a.task]
     print(f"{a.task} ({obs}/{act}), 1 thread, ms (min of {a.rounds}), load {os.getloadavg()}")
     print(f"{'kind':16} {'kernel':>7} {'w/o products':>12} {'products in order':>17} "
           f"{'each alone':>10} {'bf16/all':>8}")
-    for kind in ("td3_d1_native", "td3_d1_bf16", "td3_d1_bf16all", "ira_native", "ira_bf16",
-                 "ira_bf16all"):
+    for kind in a.kinds.split(","):
         r = measure(kind, obs, act, a.rounds)
         print(f"{kind:16} {r['kernel']:7.2f} {r['without products']:12.2f} "
               f"{r['products in order']:17.2f} {r['products each alone']:10.2f} "

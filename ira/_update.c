@@ -40,7 +40,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define UPD_ABI 5
+#define UPD_ABI 6
 #define MAXL 8
 
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
@@ -88,6 +88,7 @@ typedef struct {
      * target-actor pointers alias the actor's (SAC has no target actor) */
     int32_t gaussian;
     float log_std_min, log_std_max;
+    int32_t amx;  /* bf16: 1 runs the bf16 products on AMX tiles (amx_gemm), 0 in MKL */
 } upd_net;
 
 enum {
@@ -174,6 +175,263 @@ static bf16 *twin(const upd_net *n, const float *p) {
 #define BF16_MIN 16
 static int use_bf16(int M, int N, int K) { return M >= BF16_MIN && K >= BF16_MIN && N >= 2; }
 
+/* ------------------------------------------------------------------ bf16 products on AMX
+ * amx_gemm(): row-major C[M, N] = op(A)[M, K] op(B)[K, N], bf16 inputs, fp32 accumulation
+ * and output, on the CPU's AMX tile unit (Sapphire Rapids and later), used in place of MKL's
+ * cblas_gemm_bf16bf16f32 where upd_net.amx is set (ira/native_update.py sets it where the
+ * CPU has amx_bf16 and upd_amx_available() says this build can use it). Why by hand: MKL's
+ * bf16 call costs ~10-15 us beyond its arithmetic at these sizes (bench/bf16_gemm_probe.log:
+ * a 256^3 product ~55 us, ~4x the AMX floor), and an update makes ~16-40 such calls.
+ *
+ * Tiles: TDPBF16PS C += A B takes a C tile of 16 x 16 fp32, an A tile of 16 rows x 32 bf16
+ * (row m: A[m][k0 .. k0 + 32]) and a B tile in "VNNI" layout, 16 rows x 16 pairs: row p,
+ * pair n = (B[k0 + 2p][n], B[k0 + 2p + 1][n]) (pairs of K rows interleaved). Both operands
+ * are packed per call into a thread-local buffer as a sequence of such 1 KB tiles, zero
+ * padded to multiples of 32 in M, N and K (so odd sizes need no special kernel: the padding
+ * adds zeros to every dot product), with AVX-512 moves:
+ *   A (ta = 0): row m of a tile is a (masked) 64-byte load of A's row;
+ *   A (ta = 1, A stored [K, M], the weight gradients' X^T and dY^T): rows 2p and 2p + 1
+ *     interleaved into 32-bit pairs (p, m), then a 16 x 16 transpose of the 32-bit words;
+ *   B (tb = 0, B stored [K, N]): rows 2p and 2p + 1 interleaved;
+ *   B (tb = 1, B stored [N, K], the actor's forward W^T and the backward's W^T): row n's
+ *     32 bf16 are already 16 pairs (n, p): a 16 x 16 transpose of the 32-bit words.
+ * The packing is ~5-15 % of a 256-wide product's time. (Keeping the weights pre-packed in
+ * the Adam / Polyak loops would save the B packing of the forward and backward products,
+ * but needs two packed copies per weight, for W and W^T, and a second set of shadows.)
+ * The kernel then runs 2 x 2 C tiles (32 x 32 of C) at a time over K: per 32 of K, 2 A and 2
+ * B tile loads feed 4 TDPBF16PS. Tiles inside C are stored straight into C; edge tiles go
+ * through a 16 x 16 buffer. Products are exact in fp32 and accumulated in fp32 (round to
+ * nearest even), as MKL's: only the order of the additions differs (tests/test_amx.py).
+ * Without AMX in the build (no -march=native, or a CPU without it) upd_amx_available() is 0
+ * and every bf16 product goes to MKL. */
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BW__) && \
+    defined(__AVX512VL__) && defined(__linux__)
+#define UPD_AMX 1
+#include <cpuid.h>
+#include <immintrin.h>
+#include <stdlib.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define ARCH_REQ_XCOMP_PERM 0x1023
+#define XFEATURE_XTILEDATA 18
+#define AMX_TILE_BF16 512  /* bf16 per packed tile: 16 rows x 64 bytes */
+
+static int amx_state = -1;  /* -1: not asked yet; 0: unavailable; 1: usable */
+
+/* 1 if this process can run AMX tiles: the CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7,
+ * EDX bits 24 and 22) and Linux granted the tile data state (asked once per process). */
+int upd_amx_available(void) {
+    if (amx_state < 0) {
+        unsigned a, b, c, d;
+        int ok = __get_cpuid_count(7, 0, &a, &b, &c, &d) && (d >> 24 & 1) && (d >> 22 & 1);
+        ok = ok && syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0;
+        amx_state = ok;
+    }
+    return amx_state;
+}
+
+typedef struct {
+    uint8_t palette, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} amx_config;
+
+/* The thread's packing buffer, grown as needed (never shrunk). NULL if malloc fails. */
+static _Thread_local bf16 *amx_buf;
+static _Thread_local size_t amx_cap;
+static bf16 *amx_space(size_t count) {
+    if (count > amx_cap) {
+        free(amx_buf);
+        amx_buf = aligned_alloc(64, (count * sizeof(bf16) + 63) & ~(size_t)63);
+        amx_cap = amx_buf ? count : 0;
+    }
+    return amx_buf;
+}
+
+static inline int round32(int x) { return (x + 31) & ~31; }
+
+/* lanes [0, count) of a 16- or 32-lane mask (count clipped to [0, lanes]) */
+static inline __mmask32 lanes(int count, int max) {
+    count = count < 0 ? 0 : (count > max ? max : count);
+    return count >= 32 ? 0xffffffffu : ((1u << count) - 1u);
+}
+
+/* 16 x 16 transpose of 32-bit words: r[i] word j <-> r[j] word i. Four rounds of swapping
+ * the off-diagonal d x d blocks (d = 8, 4, 2, 1) of each 2d x 2d block: row i (i & d = 0)
+ * takes its top-right block from row i + d, row i + d its bottom-left from row i. */
+static const int32_t transpose_lo[4][16] __attribute__((aligned(64))) = {
+    {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23},
+    {0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27},
+    {0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29},
+    {0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30}};
+static const int32_t transpose_hi[4][16] __attribute__((aligned(64))) = {
+    {8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31},
+    {4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31},
+    {2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31},
+    {1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31}};
+static inline void transpose32(__m512i *r) {
+    for (int s = 0, d = 8; s < 4; s++, d /= 2) {
+        const __m512i lo = _mm512_load_si512(transpose_lo[s]);
+        const __m512i hi = _mm512_load_si512(transpose_hi[s]);
+        for (int i = 0; i < 16; i++) {
+            if (i & d) continue;
+            const __m512i a = r[i], b = r[i + d];
+            r[i] = _mm512_permutex2var_epi32(a, lo, b);
+            r[i + d] = _mm512_permutex2var_epi32(a, hi, b);
+        }
+    }
+}
+
+/* [x0 y0 x1 y1 ... x15 y15] from two rows of 16 bf16 */
+static inline __m512i interleave16(__m256i x, __m256i y) {
+    static const int16_t idx[32] = {0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23,
+                                    8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31};
+    const __m512i xy = _mm512_inserti64x4(_mm512_castsi256_si512(x), y, 1);
+    return _mm512_permutexvar_epi16(_mm512_loadu_si512(idx), xy);
+}
+
+/* 16 bf16 of row `row` (< rows, else zeros) from column c0, lanes past `cols` zero */
+static inline __m256i load16(const bf16 *X, int ld, int row, int rows, int c0, int cols) {
+    if (row >= rows) return _mm256_setzero_si256();
+    return _mm256_maskz_loadu_epi16((__mmask16)lanes(cols - c0, 16), X + (int64_t)row * ld + c0);
+}
+
+static inline __m512i load32(const bf16 *X, int ld, int row, int rows, int c0, int cols) {
+    if (row >= rows) return _mm512_setzero_si512();
+    return _mm512_maskz_loadu_epi16(lanes(cols - c0, 32), X + (int64_t)row * ld + c0);
+}
+
+/* op(A) [M, K] into tiles (mb, kb) at out + (mb * KB + kb) * 512, M and K padded to 32 */
+static void amx_pack_a(int ta, int M, int K, const bf16 *A, int lda, bf16 *out) {
+    const int MB = round32(M) / 16, KB = round32(K) / 32;
+    for (int mb = 0; mb < MB; mb++)
+        for (int kb = 0; kb < KB; kb++) {
+            bf16 *t = out + ((int64_t)mb * KB + kb) * AMX_TILE_BF16;
+            if (!ta) {
+                for (int r = 0; r < 16; r++)
+                    _mm512_store_si512(t + 32 * r, load32(A, lda, mb * 16 + r, M, kb * 32, K));
+                continue;
+            }
+            __m512i v[16];  /* v[p] word m = (A[k0 + 2p][m], A[k0 + 2p + 1][m]), A = [K, M] */
+            for (int p = 0; p < 16; p++) {
+                const int k = kb * 32 + 2 * p;
+                v[p] = interleave16(load16(A, lda, k, K, mb * 16, M),
+                                    load16(A, lda, k + 1, K, mb * 16, M));
+            }
+            transpose32(v);
+            for (int r = 0; r < 16; r++) _mm512_store_si512(t + 32 * r, v[r]);
+        }
+}
+
+/* op(B) [K, N] into VNNI tiles (nb, kb) at out + (nb * KB + kb) * 512, K and N padded to 32 */
+static void amx_pack_b(int tb, int K, int N, const bf16 *B, int ldb, bf16 *out) {
+    const int NB = round32(N) / 16, KB = round32(K) / 32;
+    for (int nb = 0; nb < NB; nb++)
+        for (int kb = 0; kb < KB; kb++) {
+            bf16 *t = out + ((int64_t)nb * KB + kb) * AMX_TILE_BF16;
+            if (!tb) {
+                for (int p = 0; p < 16; p++) {
+                    const int k = kb * 32 + 2 * p;
+                    _mm512_store_si512(t + 32 * p,
+                                       interleave16(load16(B, ldb, k, K, nb * 16, N),
+                                                    load16(B, ldb, k + 1, K, nb * 16, N)));
+                }
+                continue;
+            }
+            __m512i v[16];  /* v[n] word p = (B[k0 + 2p][n], B[k0 + 2p + 1][n]), B = [N, K] */
+            for (int r = 0; r < 16; r++) v[r] = load32(B, ldb, nb * 16 + r, N, kb * 32, K);
+            transpose32(v);
+            for (int p = 0; p < 16; p++) _mm512_store_si512(t + 32 * p, v[p]);
+        }
+}
+
+/* C tile `tile` (an immediate) to C rows r0.., columns c0..: straight when it lies inside */
+#define AMX_STORE(tile, r0, c0)                                                        \
+    do {                                                                               \
+        if ((r0) < M && (c0) < N) {                                                    \
+            if ((r0) + 16 <= M && (c0) + 16 <= N) {                                    \
+                _tile_stored(tile, C + (int64_t)(r0) * ldc + (c0), ldc * 4);           \
+            } else {                                                                   \
+                _tile_stored(tile, edge, 64);                                          \
+                for (int r = 0; r < 16 && (r0) + r < M; r++)                           \
+                    for (int j = 0; j < 16 && (c0) + j < N; j++)                       \
+                        C[(int64_t)((r0) + r) * ldc + (c0) + j] = edge[16 * r + j];    \
+            }                                                                          \
+        }                                                                              \
+    } while (0)
+
+/* C = op(A) op(B) as described above; returns -1 (nothing done) if the buffer cannot grow */
+static int amx_gemm(int ta, int tb, int M, int N, int K, const bf16 *A, int lda,
+                    const bf16 *B, int ldb, float *C, int ldc) {
+    const int Mp = round32(M), Np = round32(N), KB = round32(K) / 32;
+    /* A as it is (row-major, whole tiles) needs no packing: tile (mb, kb) is then at
+     * A + mb * 16 * lda + kb * 32 with a row stride of lda */
+    const int direct = !ta && M % 32 == 0 && K % 32 == 0;
+    const int64_t a_count = direct ? 0 : (int64_t)Mp * KB * 32, b_count = (int64_t)Np * KB * 32;
+    bf16 *Bp = amx_space((size_t)(a_count + b_count));
+    if (!Bp) return -1;
+    bf16 *Ap = Bp + b_count;
+    if (!direct) amx_pack_a(ta, M, K, A, lda, Ap);
+    amx_pack_b(tb, K, N, B, ldb, Bp);
+    /* A tile (mb, kb): a_tile + mb * a_row + kb * a_col, rows a_stride bytes apart */
+    const bf16 *a_tile = direct ? A : Ap;
+    const int64_t a_row = direct ? 16 * (int64_t)lda : (int64_t)KB * AMX_TILE_BF16;
+    const int64_t a_col = direct ? 32 : AMX_TILE_BF16, a_stride = direct ? 2 * (int64_t)lda : 64;
+    amx_config cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.palette = 1;
+    for (int t = 0; t < 8; t++) cfg.rows[t] = 16, cfg.colsb[t] = 64;
+    _tile_loadconfig(&cfg);
+    float edge[256] __attribute__((aligned(64)));
+    for (int nb = 0; nb < Np / 16; nb += 2)
+        for (int mb = 0; mb < Mp / 16; mb += 2) {
+            const bf16 *a0 = a_tile + mb * a_row, *a1 = a0 + a_row;
+            const bf16 *b0 = Bp + (int64_t)nb * KB * AMX_TILE_BF16, *b1 = b0 + KB * AMX_TILE_BF16;
+            _tile_zero(0);
+            _tile_zero(1);
+            _tile_zero(2);
+            _tile_zero(3);
+            for (int kb = 0; kb < KB; kb++) {
+                const int64_t o = (int64_t)kb * AMX_TILE_BF16;
+                _tile_loadd(4, a0 + kb * a_col, a_stride);
+                _tile_loadd(5, a1 + kb * a_col, a_stride);
+                _tile_loadd(6, b0 + o, 64);
+                _tile_loadd(7, b1 + o, 64);
+                _tile_dpbf16ps(0, 4, 6);
+                _tile_dpbf16ps(1, 4, 7);
+                _tile_dpbf16ps(2, 5, 6);
+                _tile_dpbf16ps(3, 5, 7);
+            }
+            const int r0 = mb * 16, c0 = nb * 16;
+            AMX_STORE(0, r0, c0);
+            AMX_STORE(1, r0, c0 + 16);
+            AMX_STORE(2, r0 + 16, c0);
+            AMX_STORE(3, r0 + 16, c0 + 16);
+        }
+    _tile_release();
+    return 0;
+}
+#else
+int upd_amx_available(void) { return 0; }
+static int amx_gemm(int ta, int tb, int M, int N, int K, const bf16 *A, int lda,
+                    const bf16 *B, int ldb, float *C, int ldc) {
+    (void)ta, (void)tb, (void)M, (void)N, (void)K, (void)A, (void)lda, (void)B, (void)ldb;
+    (void)C, (void)ldc;
+    return -1;
+}
+#endif
+
+/* The bf16 product C = op(A) op(B) (row-major, as gemm()): on AMX where n->amx, else (and
+ * if AMX cannot get its buffer) MKL's cblas_gemm_bf16bf16f32. */
+static void gemm_half(const upd_net *n, int ta, int tb, int M, int N, int K, const bf16 *A,
+                      int lda, const bf16 *B, int ldb, float *C, int ldc) {
+    if (n->amx && amx_gemm(ta, tb, M, N, K, A, lda, B, ldb, C, ldc) == 0) return;
+    ((gemm_bf16_fn)n->gemm_bf16)(CBLAS_ROW_MAJOR, ta ? CBLAS_TRANS : CBLAS_NO_TRANS,
+                                 tb ? CBLAS_TRANS : CBLAS_NO_TRANS, M, N, K, 1.0f, A, lda, B,
+                                 ldb, 0.0f, C, ldc);
+}
+
 /* The BLAS call for row-major C[M,N] = op(A)[M,K] op(B)[K,N]: in bf16 from Ah and Bh when
  * both are given, else sgemm_ on A and B (as column-major that is C^T = op(B)^T op(A)^T, so
  * A and B swap places in the call). Recorded in the trace if there is one. */
@@ -189,9 +447,7 @@ static void gemm(const upd_net *n, int ta, int tb, int M, int N, int K, const fl
         n->trace[0]++;
     }
     if (half) {
-        ((gemm_bf16_fn)n->gemm_bf16)(CBLAS_ROW_MAJOR, ta ? CBLAS_TRANS : CBLAS_NO_TRANS,
-                                     tb ? CBLAS_TRANS : CBLAS_NO_TRANS, M, N, K, 1.0f, Ah, lda,
-                                     Bh, ldb, 0.0f, C, ldc);
+        gemm_half(n, ta, tb, M, N, K, Ah, lda, Bh, ldb, C, ldc);
         return;
     }
     const char ca = ta ? 'T' : 'N', cb = tb ? 'T' : 'N';
@@ -985,9 +1241,7 @@ int upd_gemm_loop(const upd_net *n, int bf16, int ta, int tb, int M, int N, int 
     const float one = 1.0f, zero = 0.0f;
     for (int i = 0; i < reps; i++) {
         if (bf16)
-            ((gemm_bf16_fn)n->gemm_bf16)(CBLAS_ROW_MAJOR, ta ? CBLAS_TRANS : CBLAS_NO_TRANS,
-                                         tb ? CBLAS_TRANS : CBLAS_NO_TRANS, M, N, K, 1.0f, A,
-                                         lda, B, ldb, 0.0f, C, N);
+            gemm_half(n, ta, tb, M, N, K, A, lda, B, ldb, C, N);
         else
             ((sgemm_fn)n->sgemm)(&cb, &ca, &N, &M, &K, &one, B, &ldb, A, &lda, &zero, C, &N);
     }

@@ -45,7 +45,7 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 5  # must match UPD_ABI in _update.c
+_ABI = 6  # must match UPD_ABI in _update.c
 _MAXL = 8
 # metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
 # M_ALPHA, M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss,
@@ -86,7 +86,7 @@ class _Net(ctypes.Structure):
         ("scratch_h", ctypes.c_void_p), ("scratch_n", ctypes.c_int64),
         ("trace", ctypes.c_void_p), ("trace_cap", _I32), ("fp32_parts", _I32),
         ("rank_plain", _I32), ("gaussian", _I32), ("log_std_min", _F32),
-        ("log_std_max", _F32),
+        ("log_std_max", _F32), ("amx", _I32),
     ]
 
 
@@ -167,6 +167,14 @@ def bf16_unsupported() -> str | None:
     return None
 
 
+def amx_available(lib: ctypes.CDLL | None = None) -> bool:
+    """Whether the bf16 products can run on the kernel's own AMX code (`amx_gemm` in
+    _update.c) instead of MKL's bf16 GEMM: the CPU lists amx_bf16 (cpu_flags(), so that
+    $IRA_CPUINFO can simulate a CPU without it) and the kernel was built with AMX and got
+    the tile state from Linux (upd_amx_available())."""
+    return "amx_bf16" in cpu_flags() and bool((lib or _load()).upd_amx_available())
+
+
 def _load() -> ctypes.CDLL:
     lib = native.load(_SOURCE, "upd", _ABI, "native update", "--config.agent.backend=torch")
     lib.upd_scratch_floats.argtypes = [ctypes.POINTER(_Net)]
@@ -179,6 +187,7 @@ def _load() -> ctypes.CDLL:
     lib.upd_sac_update.restype = ctypes.c_int
     lib.upd_sync.argtypes = [ctypes.POINTER(_Net)]
     lib.upd_sync.restype = ctypes.c_int
+    lib.upd_amx_available.restype = ctypes.c_int
     lib.upd_gemm_loop.argtypes = [ctypes.POINTER(_Net), *[ctypes.c_int] * 6, ctypes.c_void_p,
                                   ctypes.c_void_p, _P, ctypes.c_int]
     lib.upd_gemm_loop.restype = ctypes.c_int
@@ -211,9 +220,12 @@ class NativeUpdate:
     """Runs `agent`'s updates through the kernel; holds the gradient and work buffers."""
 
     def __init__(self, agent, precision: str = "fp32",
-                 fp32_parts: tuple[str, ...] = DEFAULT_FP32_PARTS, rank_delta: bool = True):
+                 fp32_parts: tuple[str, ...] = DEFAULT_FP32_PARTS, rank_delta: bool = True,
+                 amx: bool | None = None):
         """precision: fp32 | bf16; fp32_parts (bf16): parts kept in fp32 (PARTS);
-        rank_delta=False (bf16, for measurements only) ranks without the delta split."""
+        rank_delta=False (bf16, for measurements only) ranks without the delta split;
+        amx (bf16): the products on the kernel's AMX code (True), in MKL (False), or the
+        former where amx_available() (None)."""
         why = unsupported(agent)
         if why is not None:
             raise ValueError(f"agent.backend='native' cannot run this agent: {why}; set "
@@ -279,6 +291,11 @@ class NativeUpdate:
                        agent.critic_target_flat)
         if precision == "bf16":
             net.bf16, net.gemm_bf16 = 1, _torch_symbol("cblas_gemm_bf16bf16f32")
+            can = amx_available(self.lib)
+            if amx and not can:
+                raise native.NativeBuildError("amx=True, but this CPU or kernel build has no "
+                                              "AMX (amx_bf16 in /proc/cpuinfo, -march=native)")
+            net.amx = int(can if amx is None else amx)
             net.fp32_parts = sum(PARTS[p] for p in fp32_parts)
             net.rank_plain = int(not rank_delta)
             # the bf16 shadows of the four parameter vectors, same layout (SAC: the

@@ -540,9 +540,9 @@ def test_each_bf16_product_is_within_the_dot_product_bound(ta, tb, m, n, k):
     scale = (a.T if ta else a).to(D).abs() @ (b.T if tb else b).to(D).abs()
     c = torch.zeros(m, n)
     args = (agent._native.net, 1, ta, tb, m, n, k)
+    ha, hb = a.bfloat16(), b.bfloat16()  # held while the kernel reads them
     assert agent._native.lib.upd_gemm_loop(
-        nu.ctypes.byref(args[0]), *args[1:], a.bfloat16().data_ptr(), b.bfloat16().data_ptr(),
-        nu._ptr(c), 1) == 0
+        nu.ctypes.byref(args[0]), *args[1:], ha.data_ptr(), hb.data_ptr(), nu._ptr(c), 1) == 0
     err = (c.to(D) - exact).abs()
     assert (err <= gamma(k, U_BF16) * scale).all()
     assert (err > gamma(k, 0.0) * scale).any()  # it did round to bf16

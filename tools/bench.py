@@ -7,7 +7,8 @@ r"""Update-step timings against their arithmetic floors (and the retrieval table
 For each update kind (TD3 with d=2, TD3 with d=1, IRA; no suffix: the PyTorch update;
 "_native": `agent.backend = "native"`, ira/_update.c, fp32; "_bf16": the same with
 `agent.precision = "bf16"`; "_bf16all": bf16 with no part kept in fp32, the speed the
-default's fp32 actor-step forward costs) at the observation/action sizes of cheetah
+default's fp32 actor-step forward costs; "_bf16mkl": bf16 with the products in MKL's bf16
+GEMM instead of the kernel's AMX code, as before that existed) at the observation/action sizes of cheetah
 (17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))` on random data
 (IRA also adds one action to its explored-action buffer per update, as in training, so the
 retrieval index upkeep is included). Two floors:
@@ -95,7 +96,7 @@ def matmul_gflops(repeats: int = 200) -> float:
     return best
 
 
-SUFFIXES = ("_native", "_bf16", "_bf16all")
+SUFFIXES = ("_native", "_bf16", "_bf16all", "_bf16mkl")
 
 
 def base_kind(kind: str) -> str:
@@ -108,8 +109,9 @@ def base_kind(kind: str) -> str:
 # ---------------------------------------------------------------- timing
 def build(kind: str, obs: int, act: int, data: str = "saturated"):
     native = kind.endswith(SUFFIXES)
-    bf16 = kind.endswith(("_bf16", "_bf16all"))
+    bf16 = kind.endswith(("_bf16", "_bf16all", "_bf16mkl"))
     every_part = kind.endswith("_bf16all")
+    mkl = kind.endswith("_bf16mkl")
     kind = base_kind(kind)
     algorithm = {"td3_d2": "td3", "td3_d1": "td3", "ira": "ira"}[kind]
     c = base.get_config(algorithm=algorithm)
@@ -142,6 +144,10 @@ def build(kind: str, obs: int, act: int, data: str = "saturated"):
         from ira.native_update import NativeUpdate
 
         agent._native = NativeUpdate(agent, "bf16", fp32_parts=())
+    if mkl:  # the bf16 products in MKL's GEMM, not the kernel's AMX code (as before it)
+        from ira.native_update import NativeUpdate
+
+        agent._native = NativeUpdate(agent, "bf16", amx=False)
     stream = action_data(data, 100_000, act, g) if kind == "ira" else None
     return agent, replay, buf, stream
 
