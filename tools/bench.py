@@ -16,7 +16,8 @@ retrieval index upkeep is included). Two floors:
   throughput measured in the same run at 256x256;
 - bf16: the sum, over the products one native bf16 update actually makes (traced from the
   kernel, `NativeUpdate.start_trace`), of each product's time at its own shape alone, in
-  bf16 or fp32, whichever is faster there (what the products alone could cost).
+  bf16 (on the kernel's AMX code where the CPU has it, else MKL's) or fp32, whichever is
+  faster there (what the products alone could cost).
 For IRA it also times the k-NN search (+ gather) of pi(s) alone, since the targets are
 "<= 1.5x the bf16 floor plus the search". All of it is timed in interleaved rounds so that
 machine noise hits every kind alike; the reported time is the median over rounds (and the
@@ -215,9 +216,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--retrieval", action="store_true", help="also run the retrieval table")
     p.add_argument("--kinds", default="td3_d2_native,td3_d1_native,ira_native,td3_d2_bf16,"
-                   "td3_d1_bf16,ira_bf16,td3_d2_bf16all,td3_d1_bf16all,ira_bf16all",
+                   "td3_d1_bf16,ira_bf16,td3_d2_bf16mkl,td3_d1_bf16mkl,ira_bf16mkl,"
+                   "td3_d2_bf16all,td3_d1_bf16all,ira_bf16all",
                    help="comma-separated; suffix none (PyTorch), _native (native fp32), "
-                   "_bf16 (native bf16) or _bf16all (bf16 with no part kept in fp32)")
+                   "_bf16 (native bf16), _bf16mkl (its products in MKL, not on the kernel's "
+                   "AMX code) or _bf16all (bf16 with no part kept in fp32)")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -299,10 +302,15 @@ def main() -> None:
               f"{fb['fp32_only_ms']:.2f})")
     for (task, kind), r in by.items():
         fp32 = (task, base_kind(kind) + "_native")
-        if kind.endswith(("_bf16", "_bf16all")) and fp32 in by:
+        if kind.endswith(("_bf16", "_bf16all", "_bf16mkl")) and fp32 in by:
             f = by[fp32]
             print(f"{task} {kind}: native fp32 / bf16 time {f['ms'] / r['ms']:.2f}x "
                   f"(medians; of the fastest rounds {f['ms_min'] / r['ms_min']:.2f}x)")
+        mkl = (task, kind + "mkl")
+        if kind.endswith("_bf16") and mkl in by:
+            m = by[mkl]
+            print(f"{task} {kind}: bf16 in MKL / on AMX time {m['ms'] / r['ms']:.2f}x "
+                  f"(medians; of the fastest rounds {m['ms_min'] / r['ms_min']:.2f}x)")
     for task in SIZES:
         if (task, "ira") in by and (task, "td3_d1") in by:
             i, t = by[(task, "ira")], by[(task, "td3_d1")]
