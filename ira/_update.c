@@ -13,9 +13,10 @@
  * tests/test_native_update.py checks every gradient against autograd.
  *
  * Precision (agent.precision): "fp32" runs every product in sgemm_. "bf16" runs the wide
- * products (half_product(): use_bf16()'s shapes, outside the parts kept in fp32) in MKL's
- * cblas_gemm_bf16bf16f32 (bf16 inputs, fp32 accumulation and output; AMX on CPUs that have
- * it), also taken from libtorch_cpu. Its inputs are bf16 copies ("twins") written by the
+ * products (half_product(): use_bf16()'s shapes, outside the parts kept in fp32) with bf16
+ * inputs and fp32 accumulation and output: on AMX tiles (amx_gemm(), its own section below)
+ * where upd_net.amx is set, else in MKL's cblas_gemm_bf16bf16f32, also taken from
+ * libtorch_cpu. Their inputs are bf16 copies ("twins") written by the
  * loops that produce the fp32 values: the epilogues after each product, the ReLU / tanh
  * backward, the concatenations, and, for the weights, the Adam and Polyak loops (the four
  * parameter vectors have bf16 shadows of the same layout, kept current as they are
@@ -179,29 +180,34 @@ static int use_bf16(int M, int N, int K) { return M >= BF16_MIN && K >= BF16_MIN
  * amx_gemm(): row-major C[M, N] = op(A)[M, K] op(B)[K, N], bf16 inputs, fp32 accumulation
  * and output, on the CPU's AMX tile unit (Sapphire Rapids and later), used in place of MKL's
  * cblas_gemm_bf16bf16f32 where upd_net.amx is set (ira/native_update.py sets it where the
- * CPU has amx_bf16 and upd_amx_available() says this build can use it). Why by hand: MKL's
- * bf16 call costs ~10-15 us beyond its arithmetic at these sizes (bench/bf16_gemm_probe.log:
- * a 256^3 product ~55 us, ~4x the AMX floor), and an update makes ~16-40 such calls.
+ * CPU lists amx_bf16 and upd_amx_available() says this build can use it).
  *
  * Tiles: TDPBF16PS C += A B takes a C tile of 16 x 16 fp32, an A tile of 16 rows x 32 bf16
  * (row m: A[m][k0 .. k0 + 32]) and a B tile in "VNNI" layout, 16 rows x 16 pairs: row p,
- * pair n = (B[k0 + 2p][n], B[k0 + 2p + 1][n]) (pairs of K rows interleaved). Both operands
+ * pair n = (B[k0 + 2p][n], B[k0 + 2p + 1][n]) (pairs of K rows interleaved). The operands
  * are packed per call into a thread-local buffer as a sequence of such 1 KB tiles, zero
  * padded to multiples of 32 in M, N and K (so odd sizes need no special kernel: the padding
- * adds zeros to every dot product), with AVX-512 moves:
- *   A (ta = 0): row m of a tile is a (masked) 64-byte load of A's row;
- *   A (ta = 1, A stored [K, M], the weight gradients' X^T and dY^T): rows 2p and 2p + 1
+ * adds zeros to the dot products), with AVX-512 moves:
+ *   A (ta = 0): not packed where M and K are multiples of 32 (tiles are loaded from A with
+ *     its row stride), else row m of a tile is a masked 64-byte load of A's row;
+ *   A (ta = 1, A stored [K, M]: the weight gradients' X^T and dY^T): rows 2p and 2p + 1
  *     interleaved into 32-bit pairs (p, m), then a 16 x 16 transpose of the 32-bit words;
  *   B (tb = 0, B stored [K, N]): rows 2p and 2p + 1 interleaved;
- *   B (tb = 1, B stored [N, K], the actor's forward W^T and the backward's W^T): row n's
- *     32 bf16 are already 16 pairs (n, p): a 16 x 16 transpose of the 32-bit words.
- * The packing is ~5-15 % of a 256-wide product's time. (Keeping the weights pre-packed in
- * the Adam / Polyak loops would save the B packing of the forward and backward products,
- * but needs two packed copies per weight, for W and W^T, and a second set of shadows.)
- * The kernel then runs 2 x 2 C tiles (32 x 32 of C) at a time over K: per 32 of K, 2 A and 2
- * B tile loads feed 4 TDPBF16PS. Tiles inside C are stored straight into C; edge tiles go
- * through a 16 x 16 buffer. Products are exact in fp32 and accumulated in fp32 (round to
- * nearest even), as MKL's: only the order of the additions differs (tests/test_amx.py).
+ *   B (tb = 1, B stored [N, K]: the actor's forward W^T, the backward's W^T): row n's 32
+ *     bf16 are already 16 pairs (n, p): a 16 x 16 transpose of the 32-bit words.
+ * The kernel then runs 2 x 2 C tiles (32 x 32 of C) at a time over K: per 32 of K, 2 A and
+ * 2 B tile loads feed 4 TDPBF16PS. Tiles inside C are stored straight into C, edge tiles
+ * through a 16 x 16 buffer. The products of bf16 pairs are exact in fp32 and accumulated in
+ * fp32 in K order, as MKL's: at every shape of the update the two give the same bits
+ * (tests/test_amx.py holds them to the accumulation bound only).
+ *
+ * Measured (bench/bf16_gemm_probe.log, bench/README.md): a 256^3 product alone takes
+ * ~28-37 us here, packing 4-9 us of it, against MKL's ~31-35 us: MKL's bf16 call is not
+ * slow when hot, the gain is in the update's own sequence (cold operands, the ranking's
+ * 250-row chunks). Not done, since it would not pay: weights kept pre-packed by the Adam
+ * and Polyak loops (the B packing is 5-9 us per call, and each weight is used once or twice
+ * per update between two writes, so it would move the cost, not remove it; it needs two
+ * packed copies per weight, for W and W^T).
  * Without AMX in the build (no -march=native, or a CPU without it) upd_amx_available() is 0
  * and every bf16 product goes to MKL. */
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BW__) && \

@@ -14,7 +14,9 @@ target-policy noise is still drawn by the Agent's generator. Results agree with 
 backend to float rounding, not bit for bit (tests/test_native_update.py).
 
 `agent.precision = "bf16"` runs the wide matrix products in bf16 with fp32 accumulation
-(MKL's cblas_gemm_bf16bf16f32 from the same libtorch_cpu, on the CPU's AMX units); the
+(on the CPU's AMX tiles through the kernel's own code where the CPU lists amx_bf16 and the
+kernel was built for it, `amx_available()`; else MKL's cblas_gemm_bf16bf16f32 from the same
+libtorch_cpu, with the same results up to the order of the fp32 additions); the
 master weights, Adam, Polyak, losses, TD targets and the ranking's comparisons stay fp32
 (ira/_update.c says which products and why; bench/README.md has the speed and the
 evidence that it learns the same). The kernel keeps bf16 shadows of the four parameter

@@ -8,10 +8,10 @@ For each update kind (TD3 with d=2, TD3 with d=1, IRA; no suffix: the PyTorch up
 "_native": `agent.backend = "native"`, ira/_update.c, fp32; "_bf16": the same with
 `agent.precision = "bf16"`; "_bf16all": bf16 with no part kept in fp32, the speed the
 default's fp32 actor-step forward costs; "_bf16mkl": bf16 with the products in MKL's bf16
-GEMM instead of the kernel's AMX code, as before that existed) at the observation/action sizes of cheetah
-(17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))` on random data
-(IRA also adds one action to its explored-action buffer per update, as in training, so the
-retrieval index upkeep is included). Two floors:
+GEMM instead of the kernel's AMX code, as before that existed) at the observation/action
+sizes of cheetah (17/6) and humanoid (67/21), it times `agent.update(replay.sample(256))`
+on random data (IRA also adds one action to its explored-action buffer per update, as in
+training, so the retrieval index upkeep is included). Two floors:
 - fp32: the update's matmul FLOPs counted from the layer shapes / the fp32 matmul
   throughput measured in the same run at 256x256;
 - bf16: the sum, over the products one native bf16 update actually makes (traced from the
