@@ -41,6 +41,12 @@
 #include <stdint.h>
 #include <string.h>
 
+#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__)
+/* Elementwise loops in 512-bit vectors where the CPU has them (gcc prefers 256 bits
+ * otherwise): the same IEEE operations per element, so the same results. */
+#pragma GCC target("prefer-vector-width=512")
+#endif
+
 #define UPD_ABI 6
 #define MAXL 8
 
