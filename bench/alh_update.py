@@ -1,4 +1,4 @@
-r"""ALH's update time against TD3's (both d = 2, PyTorch backend), side by side.
+r"""ALH's update time against TD3's (both d = 2), PyTorch and native backends, side by side.
 
   python bench/alh_update.py --threads 1 > bench/alh_update.log
 
@@ -10,7 +10,9 @@ median over rounds is reported):
   alh        `ALHAgent.update` (the memory step amortised over its 10 updates);
   alh_td3    the TD3 part alone: `Agent.update` on [s, h] inputs (81 / 131 wide);
   alh_hyp    the per-sample hypotheses alone (`ALHAgent.batch_hypotheses`);
-  alh_mem    one memory step (`ALHAgent.memory_step`), not amortised.
+  alh_mem    one memory step (`ALHAgent.memory_step`), not amortised;
+  *_native   the same with agent.backend = "native" (ALH: its TD3 part in ira/_update.c,
+             the hypothesis model in PyTorch either way).
 """
 
 from __future__ import annotations
@@ -40,9 +42,14 @@ B = 256
 
 def setups(obs: int, act: int):
     td3, replay, _, _ = build("td3_d2", obs, act)
-    c = base.get_config(algorithm="alh")
-    c.num_steps = 10**7
-    agent = ALHAgent(configlib.resolve(c), obs, act, seed=0)
+    td3_native, _, _, _ = build("td3_d2_native", obs, act)
+    agents = {}
+    for backend in ("torch", "native"):
+        c = base.get_config(algorithm="alh")
+        c.num_steps = 10**7
+        c.agent.backend = backend
+        agents[backend] = ALHAgent(configlib.resolve(c), obs, act, seed=0)
+    agent, native = agents["torch"], agents["native"]
     h_dim = agent.hypothesis_dim
 
     def augmented():
@@ -57,6 +64,9 @@ def setups(obs: int, act: int):
         "alh_td3": lambda: agent.td3.update(augmented()),
         "alh_hyp": lambda: agent.batch_hypotheses(replay.sample(B)),
         "alh_mem": lambda: agent.memory_step(replay.sample(B)),
+        "td3_native": lambda: td3_native.update(replay.sample(B)),
+        "alh_native": lambda: native.update(replay.sample(B)),
+        "alh_td3_native": lambda: native.td3.update(augmented()),
     }
 
 
@@ -86,12 +96,12 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, torch threads "
           f"{torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}; median of {a.rounds} "
           f"interleaved rounds of {a.updates} calls")
-    print(f"{'task':9} {'kind':8} {'ms':>7} {'p90':>7} {'/ td3':>6}")
+    print(f"{'task':9} {'kind':14} {'ms':>7} {'p90':>7} {'/ td3':>6}")
     for (task, kind), ts in times.items():
         med = statistics.median(ts)
         ref = statistics.median(times[(task, "td3")])
         p90 = sorted(ts)[int(0.9 * (len(ts) - 1))]
-        print(f"{task:9} {kind:8} {1e3 * med:7.2f} {1e3 * p90:7.2f} {med / ref:6.2f}")
+        print(f"{task:9} {kind:14} {1e3 * med:7.2f} {1e3 * p90:7.2f} {med / ref:6.2f}")
 
 
 if __name__ == "__main__":

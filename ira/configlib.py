@@ -255,17 +255,18 @@ def validate(config: config_dict.ConfigDict) -> None:
         _validate_mbpo(config)
     elif spec.learner == "ppo":
         _validate_ppo(config)
-    if config.agent.backend == "native" and spec.learner not in ("td3", "sac", "mbpo"):
-        raise ConfigError(f"agent.backend=native implements the TD3-family and SAC updates, "
-                          f"not {config.algorithm}: set --config.agent.backend=torch")
+    if config.agent.backend == "native" and spec.learner not in ("td3", "alh", "sac", "mbpo"):
+        raise ConfigError(f"agent.backend=native implements the off-policy updates (the TD3 "
+                          f"family, ALH, SAC, MBPO), not {config.algorithm}: set "
+                          f"--config.agent.backend=torch")
     if config.agent.backend == "native":
         infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
         if spec.peer or infonce:
             what = "peer" if spec.peer else "ira.representation=infonce"
             raise ConfigError(f"agent.backend=native does not implement {what}: set "
                               "--config.agent.backend=torch")
-    if config.agent.precision == "bf16" and spec.learner not in ("td3", "sac", "mbpo"):
-        raise ConfigError(f"agent.precision=bf16 is the native TD3-family and SAC updates', "
+    if config.agent.precision == "bf16" and spec.learner not in ("td3", "alh", "sac", "mbpo"):
+        raise ConfigError(f"agent.precision=bf16 is the native off-policy updates', "
                           f"not {config.algorithm}'s: set --config.agent.precision=fp32")
     if config.agent.precision == "bf16":
         _check_bf16(config)

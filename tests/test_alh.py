@@ -171,6 +171,29 @@ def test_memory_step_every_train_every_updates_and_td3_every_update():
     assert m["alh/hypothesis_norm"].item() <= 1.0 + 1e-6  # means of unit vectors
 
 
+def test_native_backend_tracks_the_torch_one():
+    """agent.backend=native runs ALH's TD3 part (on [s, h]) through ira/_update.c: over 24
+    updates that cross memory steps, the same metrics and nearly the same weights as torch;
+    the hypothesis model (torch in both) sees the same batches and generator draws."""
+    ref, _ = make_agent(seed=2, **{"alh.train_every": 5})
+    nat, _ = make_agent(seed=2, **{"alh.train_every": 5, "agent.backend": "native"})
+    assert nat.td3._native is not None and ref.td3._native is None
+    replay_a, replay_b = filled_replay(seed=3), filled_replay(seed=3)
+    start = ref.td3.actor_flat.clone()
+    for i in range(24):
+        want = ref.update(replay_a.sample(32), want_metrics=True)
+        got = nat.update(replay_b.sample(32), want_metrics=True)
+        assert set(got) == set(want), i
+        for key in want:
+            assert got[key].item() == pytest.approx(want[key].item(), rel=1e-3, abs=1e-5), key
+    moved = (ref.td3.actor_flat - start).abs().max()
+    for name in ("actor_flat", "critic_flat", "actor_target_flat", "critic_target_flat"):
+        diff = (getattr(ref.td3, name) - getattr(nat.td3, name)).abs().max()
+        assert diff < 1e-2 * moved, name
+    assert torch.allclose(ref.model_flat, nat.model_flat, atol=1e-4)
+    assert torch.equal(ref.generator.get_state(), nat.generator.get_state())
+
+
 def test_reconstruction_improves_over_memory_steps():
     agent, _ = make_agent(**{"alh.lr": 3e-3})
     batch = filled_replay().sample(32)
@@ -288,8 +311,6 @@ def test_config_defaults_are_the_authors():
     ("alh.noise", -0.1, "alh.noise must be >= 0"),
     ("alh.hidden", (16, 0), "alh.hidden must be positive layer widths"),
     ("agent.batch_size", 2, "agent.batch_size must be >= 3"),
-    ("agent.backend", "native", "agent.backend=native implements the TD3-family and SAC "
-     "updates, not alh"),
 ])
 def test_bad_alh_values_get_one_line_messages(path, value, match):
     c = tiny_config("alh", **{path: value, "agent.replay_size": 10_000})
@@ -304,12 +325,14 @@ ARGS = ["--config=configs/cartpole_balance.py:alh", "--seed=5",
         *flag_overrides(**SMALL, **{"alh.variant": "a", "alh.train_every": 5})]
 
 
-def test_binary_runs_alh_and_resumes_bit_identically(tmp_path):
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_binary_runs_alh_and_resumes_bit_identically(tmp_path, backend):
     """A tiny ALH-a run end to end; then the same run stopped by Ctrl-C mid-episode (the
     training hypothesis mid-way) and SIGKILLed after a later checkpoint, resumed twice:
     the same weights, evaluations and metric rows as the uninterrupted run."""
     ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
-    done = run_binary([*ARGS, f"--workdir={ref}"])
+    args = [*ARGS, f"--config.agent.backend={backend}"]
+    done = run_binary([*args, f"--workdir={ref}"])
     assert done.returncode == 0, done.stderr[-2000:]
     rows = metric_rows(ref)
     assert any("alh/memory_loss" in r and "alh/hypothesis_norm" in r for r in rows)
@@ -317,13 +340,13 @@ def test_binary_runs_alh_and_resumes_bit_identically(tmp_path):
     with open(os.path.join(ref, "evals.jsonl")) as f:
         assert all("eval/q_mean" in line for line in f)
 
-    p = run_binary([*ARGS, f"--workdir={run}"], env={"IRA_FAULT": "sigint_update:37"})
+    p = run_binary([*args, f"--workdir={run}"], env={"IRA_FAULT": "sigint_update:37"})
     assert p.returncode == 130, p.stderr[-2000:]
     state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=True)
     assert state["mid_episode"] and state["agent"]["alh"]["hypothesis"]["train"] is not None
-    p = run_binary([*ARGS, f"--workdir={run}"], env={"IRA_FAULT": "update:100"})
+    p = run_binary([*args, f"--workdir={run}"], env={"IRA_FAULT": "update:100"})
     assert p.returncode == -signal.SIGKILL and "resuming" in p.stderr  # after step 200's
-    p = run_binary([*ARGS, f"--workdir={run}"])
+    p = run_binary([*args, f"--workdir={run}"])
     assert p.returncode == 0, p.stderr[-2000:]
     a, b = final_agent(ref), final_agent(run)
     for name in ("actor", "critic", "actor_target", "critic_target"):
