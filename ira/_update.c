@@ -5,7 +5,8 @@
  * and the clipped double-Q target (Eq. 10's y), the critics' squared TD error, the
  * deterministic policy gradient through Q1 (Eq. 2), Adam (ira/optim.py's FlatAdam) and the
  * Polyak average of the targets; with neighbours from the retrieval (IRA, NNTD3): their
- * ranking by min_i Q'_i in one target-critic pass (Eq. 7), RDE (Eq. 9) and GAG (Eq. 12).
+ * ranking by min_i Q'_i in one target-critic pass (Eq. 7), RDE (Eq. 9) and GAG (Eq. 12);
+ * PEER's representation term (He et al. 2023; losses.peer_loss) in RDE's place.
  * The matrix products call the BLAS sgemm_ that PyTorch itself uses (its address comes
  * from ira/native_update.py); the rest is done in a few fused loops with no per-operation
  * dispatch: bias + ReLU after each product, bias gradients accumulated in the ReLU backward,
@@ -40,7 +41,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define UPD_ABI 5
+#define UPD_ABI 6
 #define MAXL 8
 
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
@@ -113,7 +114,8 @@ typedef struct {  /* one update */
     /* guided (IRA, NNTD3): upd_policy() has computed pi(s); neighbours are its K nearest */
     int32_t guided, k;
     int32_t rank;                     /* 1: rank the K by min_i Q'_i (IRA); 0: a_opt = nearest */
-    int32_t rde;                      /* 0: none; 1: at (s, pi(s)) (Eq. 9); 2: at the replayed (s, a) */
+    int32_t rde;                      /* 0: none; 1: at (s, pi(s)) (Eq. 9); 2: at the replayed (s, a);
+                                       * 3: PEER, alpha <phi(s, a), phi'(s', a')> (not guided) */
     float alpha, mu;
     int32_t gag_mean;                 /* 1: GAG averages over action dimensions too */
     int32_t gag_scale;                /* the Q term's weight: 0 none (1); 1 "q"; 2 "grad" */
@@ -663,6 +665,9 @@ int upd_update(const upd_net *n, const upd_call *c) {
     for (int e = 0; e < E; e++) {
         const float *q = critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact);
         for (int r = 0; r < B; r++) y[r] = (e == 0 || q[r] < y[r]) ? q[r] : y[r];
+        if (c->rde == 3)  /* PEER: keep phi'(s', a') [B, H], read where RDE reads phi_sub */
+            memcpy(wk.phi_sub + (int64_t)e * B * H, layer_out(n->csz, B, wk.cact, L - 2),
+                   sizeof(float) * B * H);
     }
     double ysum = 0.0;
     for (int r = 0; r < B; r++) {
@@ -675,7 +680,7 @@ int upd_update(const upd_net *n, const upd_call *c) {
 
     /* ---- neighbours: ranked (IRA) or the nearest (NNTD3) as the anchor a_opt */
     const float *pi = layer_out(n->asz, B, wk.aact, L - 1);  /* valid when guided */
-    const int rde = c->guided ? c->rde : 0;
+    const int rde = c->rde == 3 ? 3 : (c->guided ? c->rde : 0);
     part = PART_RANK;
     if (c->guided && c->rank) {
         rank_neighbours(n, c, &wk, staged(n, wk.obs, c->obs, (int64_t)B * O),
@@ -686,7 +691,8 @@ int upd_update(const upd_net *n, const upd_call *c) {
                 c->a_opt[(int64_t)b * A + i] = c->neighbours[(int64_t)b * c->k * A + i];
     }
 
-    /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 (Eq. 10) + RDE (Eq. 9) */
+    /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 (Eq. 10) + RDE (Eq. 9) or PEER (the
+     * same inner product at the replayed (s, a), against phi'(s', a') instead of a_sub's) */
     const int rows = rde == 1 ? 2 * B : B;  /* RDE at pi(s): rows B.. 2B are (s, pi(s)) */
     const int off = rde == 1 ? B : 0;
     concat(n, wk.x, c->obs, O, c->action, A, B);

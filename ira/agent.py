@@ -292,6 +292,8 @@ class Agent:
             m["train/q2"] = v[nu.M_Q2]
         if guided and self.representation == "rde":
             m["train/rde_loss"] = v[nu.M_RDE]
+        elif self.peer_beta > 0:
+            m["train/peer_loss"] = v[nu.M_RDE]
         if update_actor:
             m["train/actor_loss"] = v[nu.M_ACTOR]
             if guided:

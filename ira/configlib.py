@@ -261,10 +261,9 @@ def validate(config: config_dict.ConfigDict) -> None:
                           f"--config.agent.backend=torch")
     if config.agent.backend == "native":
         infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
-        if spec.peer or infonce:
-            what = "peer" if spec.peer else "ira.representation=infonce"
-            raise ConfigError(f"agent.backend=native does not implement {what}: set "
-                              "--config.agent.backend=torch")
+        if infonce:
+            raise ConfigError("agent.backend=native does not implement "
+                              "ira.representation=infonce: set --config.agent.backend=torch")
     if config.agent.precision == "bf16" and spec.learner not in ("td3", "alh", "sac", "mbpo"):
         raise ConfigError(f"agent.precision=bf16 is the native off-policy updates', "
                           f"not {config.algorithm}'s: set --config.agent.precision=fp32")

@@ -45,7 +45,7 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 5  # must match UPD_ABI in _update.c
+_ABI = 6  # must match UPD_ABI in _update.c
 _MAXL = 8
 # metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
 # M_ALPHA, M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss,
@@ -198,8 +198,6 @@ def unsupported(agent) -> str | None:
     if agent.device.type != "cpu":
         return f"it runs on the CPU, not {agent.device}"
     if not _is_sac(agent):
-        if agent.peer_beta > 0:
-            return "it does not implement PEER"
         if agent.representation == "infonce":
             return "it does not implement IRA(CL)'s InfoNCE term"
     if not 2 <= len(agent.actor.layers) <= _MAXL:
@@ -318,6 +316,8 @@ class NativeUpdate:
             call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(
                 agent.representation, 0)
             call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
+            if agent.peer_beta > 0:  # PEER: RDE's inner product against phi'(s', a')
+                call.rde, call.alpha = 3, agent.peer_beta
             call.gag_scale = {"none": 0, "q": 1, "grad": 2}[agent.gag_scale]
         call.target_q, call.a_opt = _ptr(self.target_q), _ptr(self.a_opt)
         call.opt, call.sub = self.opt.data_ptr(), self.sub.data_ptr()

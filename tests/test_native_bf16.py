@@ -673,3 +673,26 @@ def test_the_scale_free_gag_weights_agree_between_precisions(gag_scale):
     # the Q term's weight shows in the actor loss
     assert got["train/actor_loss"].item() == pytest.approx(
         want["train/actor_loss"].item(), rel=2e-2, abs=1e-3)
+
+
+def test_peers_term_agrees_between_precisions():
+    """PEER's critic term (the kernel's RDE slot against phi'(s', a')) in bf16 against fp32,
+    from the same state and batches, at a weight where it dominates the critic gradient."""
+    from .test_native_update import ACT, OBS, batches
+
+    def peer(precision, beta):
+        c = base.get_config("cheetah", "run", "peer")
+        c.agent.hidden, c.agent.batch_size, c.agent.backend = (64, 64), 64, "native"
+        c.agent.precision, c.num_steps, c.start_steps, c.peer.beta = precision, 1000, 10, beta
+        return Agent(configlib.resolve(c), OBS, ACT, seed=3)
+
+    fp32, bf16, plain = peer("fp32", 0.5), peer("bf16", 0.5), peer("fp32", 0.0)
+    b = batches(1, 64, seed=8)[0]
+    want, got = fp32.update(b, want_metrics=True), bf16.update(b, want_metrics=True)
+    plain.update(b)
+    assert got["train/peer_loss"].item() == pytest.approx(want["train/peer_loss"].item(),
+                                                          rel=2e-2)
+    cos = torch.nn.functional.cosine_similarity
+    g32, g16 = fp32._native.critic_grad, bf16._native.critic_grad
+    assert cos(g32, g16, dim=0) > 0.999
+    assert cos(g32, plain._native.critic_grad, dim=0) < 0.99  # the term is what they share

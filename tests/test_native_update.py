@@ -141,10 +141,36 @@ def test_a_wrong_batch_size_is_refused():
         nat.update(batches(1, 32)[0])
 
 
-@pytest.mark.parametrize("algorithm,ira", [("peer", None), ("ira", {"representation": "infonce"})])
-def test_native_is_refused_where_it_does_not_apply(algorithm, ira):
+def test_native_is_refused_where_it_does_not_apply():
     with pytest.raises(configlib.ConfigError, match="agent.backend=torch"):
-        config(algorithm=algorithm, ira=ira)
+        config(algorithm="ira", ira={"representation": "infonce"})
+
+
+@pytest.mark.parametrize("beta", [0.5, 5e-4])  # a weight that dominates; PEER's default
+def test_peer_gradients_match_autograd_and_its_loss_is_reported(beta):
+    """PEER's term, beta sum_i mean_b <phi_i(s, a), phi'_i(s', a')> (losses.peer_loss), in
+    the kernel's critic step: the critic gradient and the metrics equal the PyTorch
+    update's; with beta = 0.5 the term moves the gradient well beyond the tolerance."""
+    def peer(backend, b=beta):
+        c = base.get_config("cheetah", "run", "peer")
+        c.agent.hidden, c.agent.batch_size, c.agent.backend = (32, 32), 64, backend
+        c.num_steps, c.start_steps, c.peer.beta = 1000, 10, b
+        return Agent(configlib.resolve(c), OBS, ACT, seed=3)
+
+    ref, nat, plain = peer("torch"), peer("native"), peer("torch", 0.0)
+    grads, plain_grads = record_gradients(ref), record_gradients(plain)
+    for b in batches(4, 64, seed=6):
+        want = ref.update(b, want_metrics=True)
+        got = nat.update(b, want_metrics=True)
+        plain.update(b)
+        assert set(got) == set(want) and "train/peer_loss" in got
+        for key in want:
+            assert got[key].item() == pytest.approx(want[key].item(), rel=1e-4, abs=1e-6), key
+        w, g = grads["critic"][-1], nat._native.critic_grad
+        scale = w.abs().max()
+        assert torch.allclose(g, w, rtol=1e-5, atol=1e-5 * scale)
+    if beta == 0.5:  # the term matters at this weight (last batch)
+        assert (w - plain_grads["critic"][-1]).abs().max() > 1e-2 * scale
 
 
 @pytest.mark.parametrize("ira", [{}, {"warmup_updates": 5, "mu_schedule": "linear",
