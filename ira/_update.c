@@ -211,11 +211,10 @@ static int use_bf16(int M, int N, int K) { return M >= BF16_MIN && K >= BF16_MIN
  *
  * Measured (bench/bf16_gemm_probe.log, bench/README.md): a 256^3 product alone takes
  * ~28-37 us here, packing 4-9 us of it, against MKL's ~31-35 us: MKL's bf16 call is not
- * slow when hot, the gain is in the update's own sequence (cold operands, the ranking's
- * 250-row chunks). Not done, since it would not pay: weights kept pre-packed by the Adam
- * and Polyak loops (the B packing is 5-9 us per call, and each weight is used once or twice
- * per update between two writes, so it would move the cost, not remove it; it needs two
- * packed copies per weight, for W and W^T).
+ * slow when hot, and a whole update gains 1.0-1.25x. Not done, since it would not pay:
+ * weights kept pre-packed by the Adam and Polyak loops (the B packing is 5-9 us per call,
+ * and each weight is used once or twice per update between two writes, so it would move
+ * the cost, not remove it; it needs two packed copies per weight, for W and W^T).
  * Without AMX in the build (no -march=native, or a CPU without it) upd_amx_available() is 0
  * and every bf16 product goes to MKL. */
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BW__) && \
