@@ -209,8 +209,8 @@ static int use_bf16(int M, int N, int K) { return M >= BF16_MIN && K >= BF16_MIN
  * fp32 in K order, as MKL's: at every shape of the update the two give the same bits
  * (tests/test_amx.py holds them to the accumulation bound only).
  *
- * Measured (bench/bf16_gemm_probe.log, bench/README.md): a 256^3 product alone takes
- * ~28-37 us here, packing 4-9 us of it, against MKL's ~31-35 us: MKL's bf16 call is not
+ * Measured (bench/amx_gemm_probe.log, bench/README.md): a 256^3 product alone takes
+ * 27-30 us here, packing 6-8 us of it, against MKL's 33-38 us: MKL's bf16 call is not
  * slow when hot, and a whole update gains 1.0-1.25x. Not done, since it would not pay:
  * weights kept pre-packed by the Adam and Polyak loops (the B packing is 5-9 us per call,
  * and each weight is used once or twice per update between two writes, so it would move
