@@ -435,11 +435,13 @@ static int amx_gemm(int ta, int tb, int M, int N, int K, const bf16 *A, int lda,
 }
 #endif
 
-/* The bf16 product C = op(A) op(B) (row-major, as gemm()): on AMX where n->amx, else (and
- * if AMX cannot get its buffer) MKL's cblas_gemm_bf16bf16f32. */
+/* The bf16 product C = op(A) op(B) (row-major, as gemm()): on AMX where n->amx (and this
+ * process may use the tiles: upd_amx_available() asks Linux once), else (and if AMX cannot
+ * get its buffer) MKL's cblas_gemm_bf16bf16f32. */
 static void gemm_half(const upd_net *n, int ta, int tb, int M, int N, int K, const bf16 *A,
                       int lda, const bf16 *B, int ldb, float *C, int ldc) {
-    if (n->amx && amx_gemm(ta, tb, M, N, K, A, lda, B, ldb, C, ldc) == 0) return;
+    if (n->amx && upd_amx_available() && amx_gemm(ta, tb, M, N, K, A, lda, B, ldb, C, ldc) == 0)
+        return;
     ((gemm_bf16_fn)n->gemm_bf16)(CBLAS_ROW_MAJOR, ta ? CBLAS_TRANS : CBLAS_NO_TRANS,
                                  tb ? CBLAS_TRANS : CBLAS_NO_TRANS, M, N, K, 1.0f, A, lda, B,
                                  ldb, 0.0f, C, ldc);
