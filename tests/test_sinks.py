@@ -19,7 +19,7 @@ from ira.logger import Clock, EpisodeRecord, Sink
 from ira.sinks import mcap_sink, scene, settings
 from ira.sinks.rerun_sink import segments
 
-from .helpers import tiny_config
+from .helpers import ROOT, tiny_config
 
 # A tiny IRA run: evaluations at steps 100 and 200 (rendered at the first only, as
 # render.every_evals=2), checkpoints at 100 and 200, 25-step episodes on cartpole.
@@ -251,26 +251,37 @@ def test_series_have_distinct_colours_and_names_per_plot(run):
     assert len({tuple(c) for c in colours}) == 3
 
 
+_DISK_FULL = r"""
+import errno, sys
+from ira.logger import Clock
+from ira.sinks import rerun_sink
+rerun_sink.FLUSH_TIMEOUT_S = 10.0
+sink = rerun_sink.RerunSink(sys.argv[1], "t", 80, 0)
+try:
+    for i in range(100):  # ~20 KB a round: the 128 KiB fill within 10 rounds
+        sink.scalars(Clock(i, i, i), {f"train/k{j}": float(i) for j in range(200)})
+        sink.flush()
+except OSError as e:
+    assert e.errno == errno.ENOSPC and sys.argv[1] in str(e), e
+    sink.close()  # the writer is gone: closing does not raise again
+    print("ENOSPC")
+"""
+
+
 def test_rerun_disk_full_is_enospc(tmp_path):
     """A full disk under the Rerun writer is OSError(ENOSPC), which main turns into its
-    one-line message and exit 4 (a tiny tmpfs; skipped where mounting is not allowed)."""
-    import errno
-
-    from ira.sinks.rerun_sink import RerunSink
-
+    one-line message and exit 4 (a tiny tmpfs; skipped where mounting is not allowed). In
+    its own process, with a deadline: Rerun's writer can leave a flush unanswered when it
+    dies (rerun_sink.FLUSH_TIMEOUT_S), and no such wait may stall the suite."""
     mount = tmp_path / "full"
     mount.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mount)],
                       capture_output=True).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        sink = RerunSink(str(mount), "t", 80, 0)
-        with pytest.raises(OSError) as e:
-            for i in range(100):  # ~20 KB a round: the 128 KiB fill within 10 rounds
-                sink.scalars(Clock(i, i, i), {f"train/k{j}": float(i) for j in range(200)})
-                sink.flush()
-        assert e.value.errno == errno.ENOSPC and str(mount) in str(e.value)
-        sink.close()  # the writer is gone: closing does not raise again
+        p = subprocess.run([sys.executable, "-c", _DISK_FULL, str(mount)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=90)
+        assert p.returncode == 0 and p.stdout.strip() == "ENOSPC", p.stderr[-2000:]
     finally:
         subprocess.run(["umount", str(mount)], check=True)
 

@@ -288,14 +288,14 @@ class RerunSink(Sink):
         self._send_pending()
         if self.rec is not None:
             with self._writing():
-                self.rec.flush()
+                self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def close(self) -> None:
         self._send_pending()
         if self.rec is not None:
             rec, self.rec = self.rec, None
             with self._writing():
-                rec.flush()
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
                 rec.disconnect()  # writes the footer
 
     def position(self) -> dict[str, Any]:
@@ -467,10 +467,18 @@ class RerunSink(Sink):
 _LOW_SPACE = 1 << 20  # bytes free below which a failed write is taken for a full disk
 
 
+# A flush waits at most this long. Rerun 0.41's file sink can wait forever otherwise: when
+# its writer thread dies on ENOSPC while a flush command is still queued behind the data it
+# failed on, nothing ever answers that command (seen once in the test suite, stack in
+# WORKSPACE.md). The timeout's RuntimeError goes through _WriteErrors like the writer's own.
+FLUSH_TIMEOUT_S = 120.0
+
+
 class _WriteErrors:
     """Turns the Rerun writer's failure on a full disk (`RuntimeError: File-writer thread
-    shut down prematurely`, after the writer thread hit ENOSPC) into OSError(ENOSPC), which
-    `ira.main` reports as a full disk (exit 4) like checkpoint and MCAP writes."""
+    shut down prematurely`, after the writer thread hit ENOSPC, or a flush that timed out
+    behind it) into OSError(ENOSPC), which `ira.main` reports as a full disk (exit 4) like
+    checkpoint and MCAP writes."""
 
     def __init__(self, sink: RerunSink):
         self.sink = sink
