@@ -19,11 +19,12 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "tools"))
 
+from bench import random_replay  # noqa: E402  (tools/bench.py)
 from configs import base  # noqa: E402
 from ira import configlib  # noqa: E402
 from ira.agent import Agent  # noqa: E402
-from ira.buffers import ReplayBuffer  # noqa: E402
 
 OBS, ACT, B = 17, 6, 256
 
@@ -40,15 +41,7 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=20)
     a = p.parse_args()
     torch.set_num_threads(1)
-    g = torch.Generator().manual_seed(0)
-    replay = ReplayBuffer(50_000, OBS, ACT, seed=0)
-    n = replay.capacity
-    replay.obs.copy_(torch.randn(n, OBS, generator=g))
-    replay.next_obs.copy_(torch.randn(n, OBS, generator=g))
-    replay.action.copy_(torch.rand(n, ACT, generator=g) * 2 - 1)
-    replay.reward.copy_(torch.rand(n, generator=g))
-    replay.discount.fill_(1.0)
-    replay.size = n
+    replay, _ = random_replay(OBS, ACT)
     kinds = {f"{alg}_{backend}": agent(alg, backend)
              for alg in ("td3", "peer") for backend in ("torch", "native")}
     times: dict[str, list[float]] = {k: [] for k in kinds}

@@ -108,6 +108,21 @@ def base_kind(kind: str) -> str:
 
 
 # ---------------------------------------------------------------- timing
+def random_replay(obs: int, act: int) -> tuple[ReplayBuffer, torch.Generator]:
+    """A full 50k-transition replay buffer of random data (normal observations, uniform
+    actions in [-1, 1], rewards in [0, 1), no terminals) and the generator that drew it."""
+    g = torch.Generator().manual_seed(0)
+    replay = ReplayBuffer(50_000, obs, act, seed=0)
+    n = replay.capacity
+    replay.obs.copy_(torch.randn(n, obs, generator=g))
+    replay.next_obs.copy_(torch.randn(n, obs, generator=g))
+    replay.action.copy_(torch.rand(n, act, generator=g) * 2 - 1)
+    replay.reward.copy_(torch.rand(n, generator=g))
+    replay.discount.fill_(1.0)
+    replay.size = n
+    return replay, g
+
+
 def build(kind: str, obs: int, act: int, data: str = "saturated"):
     native = kind.endswith(SUFFIXES)
     bf16 = kind.endswith(("_bf16", "_bf16all", "_bf16mkl"))
@@ -124,15 +139,7 @@ def build(kind: str, obs: int, act: int, data: str = "saturated"):
         c.agent.precision = "bf16"
     c.num_steps = 10**7
     c = configlib.resolve(c)
-    g = torch.Generator().manual_seed(0)
-    replay = ReplayBuffer(50_000, obs, act, seed=0)
-    n = replay.capacity
-    replay.obs.copy_(torch.randn(n, obs, generator=g))
-    replay.next_obs.copy_(torch.randn(n, obs, generator=g))
-    replay.action.copy_(torch.rand(n, act, generator=g) * 2 - 1)
-    replay.reward.copy_(torch.rand(n, generator=g))
-    replay.discount.fill_(1.0)
-    replay.size = n
+    replay, g = random_replay(obs, act)
     buf = index = None
     if kind == "ira":
         from ira.retrieval import KNNIndex
