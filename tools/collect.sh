@@ -23,7 +23,7 @@ for root in "$@"; do
     [ -f "$d/config.json" ] || continue
     rel=${d#"$root"/}
     mkdir -p "$dest/runs/$rel"
-    for f in config.json evals.jsonl meta.json summary.json metrics.jsonl stdout.log; do
+    for f in config.json evals.jsonl meta.json summary.json metrics.jsonl stdout.log REUSED.md; do
       if [ -f "$d/$f" ]; then cp "$d/$f" "$dest/runs/$rel/$f"; fi
     done
     count=$((count + 1))

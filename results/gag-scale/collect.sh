@@ -7,10 +7,13 @@ out=results/gag-scale
 tools/collect.sh "$out" runs/gag
 src=results/study-250k/runs/cheetah-run
 mkdir -p "$out/runs/cheetah-run"
-for m in ira td3 td3-d1 ira-nogag; do
+# ira-nogag is not copied: its seed 0 is in runs/gag (reused there, reuse_check.log) beside
+# step 2's seeds 1 and 2.
+for m in ira td3 td3-d1; do
   rm -rf "$out/runs/cheetah-run/$m"
   cp -r "$src/$m" "$out/runs/cheetah-run/$m"
 done
+[ -d runs/gag/cheetah-run/ira-nogag ] || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
 rm -rf "$out/runs/cheetah-run/ira-bf16"
 cp -r results/bf16-250k/runs/cheetah-run/ira-bf16 "$out/runs/cheetah-run/ira-bf16"
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
