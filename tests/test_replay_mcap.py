@@ -115,12 +115,14 @@ def test_relog_into_rrd(run, capsys, tmp_path):
     assert rows["/world/cart"] == rows["/world/pole_1"] == EPISODE
     assert rows["/world/focus"] == EPISODE + 1  # the poses and the tracked marker
     assert rows["/world/cart/cart"] == 2 and rows["/world/floor"] == 2  # pose + shape
-    # It opens on the episode (tab 1), not on the empty training curves.
+    # It opens on the episode: no tabs of training curves or probes it would leave empty.
     from .test_sinks import blueprint_rows
 
-    (tabs,) = [c for _, c in blueprint_rows(out)
-               if c.get("ContainerBlueprint:container_kind") == [1]]
-    assert tabs["ContainerBlueprint:active_tab"] == [tabs["ContainerBlueprint:contents"][1]]
+    rows = blueprint_rows(out)
+    (tabs,) = [c for _, c in rows if c.get("ContainerBlueprint:container_kind") == [1]]
+    names = {path.lstrip("/"): c.get("ContainerBlueprint:display_name",
+                                     c.get("ViewBlueprint:display_name")) for path, c in rows}
+    assert [names[t][0] for t in tabs["ContainerBlueprint:contents"]] == ["Evaluation", "Log"]
     status, _, err = tool(capsys, "rerun", workdir, f"--out={tmp_path}/no/such/ep.rrd")
     assert status == 2 and "no directory" in err
 

@@ -208,9 +208,13 @@ def test_blueprint_opens_on_the_whole_run(run):
     kind = {p: c["ViewBlueprint:class_identifier"][0] for p, c in comps.items()
             if "ViewBlueprint:class_identifier" in c}
     plots = [p for p, k in kind.items() if k == "TimeSeries"]
-    from ira.sinks.rerun_sink import TRAINING
-
-    assert len(plots) == len(TRAINING) + 3 + 4  # Training (9), Evaluation, one per probe
+    names = {comps[p]["ViewBlueprint:display_name"][0] for p in plots}
+    # IRA's Training tab (only the views it fills), Evaluation (3), one per probe (4).
+    assert names >= {"Returns", "Critic loss = TD + RDE", "Actor loss = -Q + GAG", "Q means",
+                     "Q - MC return (evaluation)", "mu and retrieval"}
+    assert not names & {"ALH: hypothesis model", "MBPO: dynamics model and rollouts",
+                        "Policy: entropy and temperature"}
+    assert len(plots) == 6 + 3 + 4
     for p in plots:
         assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
         legend = comps[f"{p}/PlotLegend"]  # in a corner the data leaves free, or hidden
@@ -223,6 +227,79 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert eye["EyeControls3D:look_target"][0] != eye["EyeControls3D:position"][0]
     logs = {comps[p]["ViewBlueprint:space_origin"][0] for p, k in kind.items() if k == "TextLog"}
     assert logs == {"/log", "/probes/log"}
+
+
+def default_views(path):
+    """The plots of an .rrd's default blueprint: [(title, queries with $origin resolved)]
+    for its time-series and bar-chart views."""
+    views, queries = {}, {}
+    for entity, c in blueprint_rows(path):
+        if c.get("ViewBlueprint:class_identifier", [None])[0] in ("TimeSeries", "BarChart"):
+            views[entity] = (c["ViewBlueprint:display_name"][0],
+                             c["ViewBlueprint:space_origin"][0])
+        if "ViewContents:query" in c:
+            queries[entity.rsplit("/", 1)[0]] = c["ViewContents:query"]
+    return [(name, [q.replace("$origin", origin.rstrip("/")) for q in queries[v]])
+            for v, (name, origin) in views.items()]
+
+
+def query_matches(queries, entity) -> bool:
+    """Whether a view with these entity-path queries ("/a", "/a/**", "- /a") shows entity."""
+    def hit(q):
+        return entity == q or (q.endswith("/**") and (entity + "/").startswith(q[:-2]))
+    return (any(hit(q) for q in queries if not q.startswith("- "))
+            and not any(hit(q[2:]) for q in queries if q.startswith("- ")))
+
+
+# Logged but no curve by design: counters and settings.
+UNPLOTTED = {"/train/episode", "/train/epochs", "/train/lr", "/train/return_scale"}
+ALGORITHM_RUNS = {
+    "ira": {}, "td3": {}, "ddpg": {}, "nntd3": {}, "peer": {},
+    "alh": {"alh.hidden": (16, 16), "alh.hypothesis_dim": 4},
+    "sac": {},
+    "ppo": {"ppo.rollout_steps": 64, "ppo.minibatches": 2, "ppo.epochs": 1},
+    "mbpo": {"mbpo.ensemble_size": 4, "mbpo.num_elites": 2, "mbpo.model_hidden": (8, 8),
+             "mbpo.model_weight_decay": (1e-3, 2e-3, 3e-3), "mbpo.model_batch_size": 16,
+             "mbpo.rollout_batch_size": 40, "mbpo.model_train_freq": 50,
+             "mbpo.epoch_length": 100, "mbpo.max_holdout": 30},
+}
+
+
+@pytest.mark.parametrize("algorithm", sorted(ALGORITHM_RUNS))
+def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algorithm,
+                                                                           tmp_path):
+    """What a user sees on opening a run of each algorithm: no empty plot (a view for
+    metrics another algorithm logs), and each training metric the run logs in some plot."""
+    from ira.loop import trainer_class
+
+    cfg = configlib.resolve(tiny_config(algorithm, num_steps=200, **{
+        "logging.rerun.enabled": True, "logging.mcap.enabled": False,
+        "logging.probes.num": 2, **ALGORITHM_RUNS[algorithm]}))
+    workdir = str(tmp_path)
+    logger, hooks = sinks.build(cfg, workdir, seed=0)
+    trainer = trainer_class(cfg)(cfg, workdir, 0, "cpu", logger, hooks)
+    trainer.run()
+    trainer.close()
+    logger.close()
+    segs = [p for _, p in segments(workdir)]
+    entities = set(read_rrd(segs)[0])
+    views = default_views(segs[0])
+    empty = [name for name, q in views if not any(query_matches(q, e) for e in entities)]
+    assert not empty, f"{algorithm}: views without data: {empty}"
+    unshown = {e for e in entities if e.startswith(("/train/", "/ira/", "/alh/", "/mbpo/"))
+               and not any(query_matches(q, e) for _, q in views)} - UNPLOTTED
+    assert not unshown, f"{algorithm}: logged but in no view: {sorted(unshown)}"
+    logs = {c["ViewBlueprint:space_origin"][0] for _, c in blueprint_rows(segs[0])
+            if c.get("ViewBlueprint:class_identifier") == ["TextLog"]}
+    if algorithm in ("ira", "nntd3"):  # the retrieval probes, with the neighbours
+        assert any(name == "p0: neighbour distances" for name, _ in views)
+        assert logs == {"/log", "/probes/log"} and "/probes/log" in entities
+    elif algorithm != "ppo":  # pi and Q at the probe states
+        assert any(name == "p1: Q(s, pi(s)), one line per critic" for name, _ in views)
+    else:  # PPO keeps no replay buffer to draw probe states from
+        assert not any(name.startswith("p0:") for name, _ in views)
+    if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log
+        assert logs == {"/log"} and "/probes/log" not in entities
 
 
 def test_series_have_distinct_colours_and_names_per_plot(run):
@@ -256,7 +333,7 @@ import errno, sys
 from ira.logger import Clock
 from ira.sinks import rerun_sink
 rerun_sink.FLUSH_TIMEOUT_S = 10.0
-sink = rerun_sink.RerunSink(sys.argv[1], "t", 80, 0)
+sink = rerun_sink.RerunSink(sys.argv[1], "t", 80, rerun_sink.Layout())
 try:
     for i in range(100):  # ~20 KB a round: the 128 KiB fill within 10 rounds
         sink.scalars(Clock(i, i, i), {f"train/k{j}": float(i) for j in range(200)})
@@ -457,11 +534,11 @@ def test_resume_from_checkpoint_continues_without_duplicates(run, tmp_path):
 def test_truncate_drops_only_what_follows_the_position(tmp_path):
     """Sink contract with synthetic data: position() marks, truncate() cuts back to it."""
     from ira.sinks.mcap_sink import McapSink
-    from ira.sinks.rerun_sink import RerunSink
+    from ira.sinks.rerun_sink import Layout, RerunSink
 
     context = type("Ctx", (), {"control_timestep": 0.01, "scene": None})()
     rec = fake_record(10)
-    r = RerunSink(str(tmp_path), "t", 80, 0, scene_source=context)
+    r = RerunSink(str(tmp_path), "t", 80, Layout(), scene_source=context)
     m = McapSink(str(tmp_path), 4096, "zstd", 80, context, {"seed": "0"})
     for sink in (r, m):
         sink.scalars(Clock(10, 20, 5), {"train/x": 1.0})
@@ -470,7 +547,7 @@ def test_truncate_drops_only_what_follows_the_position(tmp_path):
     for sink in (r, m):
         sink.episode(Clock(20, 40, 15), rec)
         sink.flush()  # a crash now: segment 1 and eval-20 exist but follow the checkpoint
-    r2 = RerunSink(str(tmp_path), "t", 80, 0, scene_source=context)
+    r2 = RerunSink(str(tmp_path), "t", 80, Layout(), scene_source=context)
     m2 = McapSink(str(tmp_path), 4096, "zstd", 80, context, {"seed": "0"})
     r2.truncate(pos["r"])
     m2.truncate(pos["m"])

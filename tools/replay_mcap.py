@@ -171,7 +171,7 @@ def cmd_export(args) -> None:
 
 
 def cmd_rerun(args) -> None:
-    from ira.sinks.rerun_sink import RerunSink
+    from ira.sinks.rerun_sink import Layout, RerunSink
 
     path = pick(args.path, args.episode)
     out_dir = os.path.dirname(os.path.abspath(args.out))
@@ -179,7 +179,7 @@ def cmd_rerun(args) -> None:
         raise ToolError(f"--out={args.out}: no directory {out_dir}: create it or pick another")
     ep = read(path)
     clock, record, scene = mcap_sink.to_record(ep)
-    sink = RerunSink(os.path.dirname(os.path.abspath(args.out)), "ira_replay", 90, 0,
+    sink = RerunSink(os.path.dirname(os.path.abspath(args.out)), "ira_replay", 90, Layout(),
                      scene_source=scene, properties={"source": os.path.abspath(path)},
                      single_file=args.out)
     sink.episode(clock, record)

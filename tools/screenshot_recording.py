@@ -10,7 +10,9 @@ GPU is needed) over the DevTools protocol, and writes `<out>/<tab>.png` once the
 stopped changing. The viewer shows a recording through its default blueprint; the tool
 switches tabs by serving, with the recording, a copy of that blueprint with another tab
 active (built by `ira.sinks.rerun_sink.blueprint` of the checkout it runs from, so run it
-from the commit that wrote the recording). Nothing else of the layout is changed.
+from the commit that wrote the recording), and sends it once more, as the active one, after
+the recording has loaded (a run re-sends its own after the first 3D poses, which would
+win). Nothing else of the layout is changed.
 
 Needs: `apt-get install chromium` (the tool says so if it is missing). Slow on a 2-core CPU
 machine (the viewer is software-rendered and each tab is a fresh page load): measured
@@ -156,8 +158,10 @@ def recordings(path: str) -> list[str]:
     return [path]
 
 
-def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str) -> list[tuple[str, str]]:
-    """(tab name, .rbl path) per tab of the run's default blueprint, that tab active."""
+def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str
+                   ) -> list[tuple[str, str, object]]:
+    """(tab name, .rbl path, blueprint) per tab of the run's default blueprint, that tab
+    active."""
     import rerun.blueprint as rrb
     from rerun.chunk import RrdReader
 
@@ -167,13 +171,14 @@ def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str) -> list[t
     app_id = reader.recordings()[0].application_id
     config = os.path.join(os.path.dirname(os.path.abspath(files[0])), "config.json")
     if not os.path.exists(config):  # not a run's recording: its own blueprint, one shot
-        return [("viewer", "")]
+        return [("viewer", "", None)]
     with open(config) as f:
-        num_probes = int(json.load(f)["logging"]["probes"]["num"])
-    bp = rerun_sink.blueprint(num_probes)
+        config = json.load(f)
+    layout = rerun_sink.Layout.of(config, int(config["logging"]["probes"]["num"]))
+    bp = rerun_sink.blueprint(layout)
     root = bp.root_container
     if not isinstance(root, rrb.Tabs):
-        return [("viewer", "")]
+        return [("viewer", "", None)]
     names = [c.name for c in root.contents]
     wanted = tabs or names
     unknown = [t for t in wanted if t not in names]
@@ -181,11 +186,24 @@ def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str) -> list[t
         raise ToolError(f"no tab {', '.join(unknown)} in the blueprint (tabs: {', '.join(names)})")
     out = []
     for name in wanted:
-        root.active_tab = names.index(name)
+        tab = rerun_sink.blueprint(layout, active_tab=names.index(name))
         path = os.path.join(tmp, f"{name}.rbl")
-        bp.save(app_id, path)
-        out.append((name, path))
+        tab.save(app_id, path)
+        out.append((name, path, tab))
     return out
+
+
+def activate(blueprint, app_id: str, recording_id: str, grpc: int) -> None:
+    """Sends `blueprint` to the served viewer as the active one, after the recording's own
+    (a run re-sends its blueprint after the first 3D poses, which would win over the .rbl
+    served beside it and leave every shot on the first tab)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id, recording_id=recording_id)  # no new, empty recording
+    rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc}/proxy")
+    rec.send_blueprint(blueprint, make_active=True, make_default=False)
+    rec.flush()
+    rec.disconnect()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,11 +233,17 @@ def main(argv: list[str] | None = None) -> int:
             raise ToolError(f"{args.path}: no such file")
         os.makedirs(args.out, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix="ira-shots-")
-        tabs = [("mcap", "")] if is_mcap else run_blueprints(
+        tabs = [("mcap", "", None)] if is_mcap else run_blueprints(
             files, args.tabs.split(",") if args.tabs else None, tmp)
         browser = Browser(width, height)
         print(f"chromium WebGL: {browser.webgl()}", file=sys.stderr)
-        for name, rbl in tabs:
+        app_id = recording_id = None
+        if not is_mcap:
+            from rerun.chunk import RrdReader
+
+            first = RrdReader(files[0]).recordings()[0]
+            app_id, recording_id = first.application_id, first.recording_id
+        for name, rbl, tab in tabs:
             t0 = time.time()
             web, grpc = free_port(), free_port()
             server = subprocess.Popen(
@@ -232,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
                 proxy = f"rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
                 browser.goto(f"http://127.0.0.1:{web}/?url={proxy}&renderer=webgl")
                 png = settled(browser, args.min_wait, args.timeout)
+                if tab is not None:
+                    activate(tab, app_id, recording_id, grpc)
+                    png = settled(browser, 5.0, args.timeout)
             finally:
                 os.killpg(server.pid, signal.SIGTERM)
                 server.wait(timeout=20)

@@ -50,12 +50,12 @@ def build(config, workdir: str, seed: int, start_step: int = 0):
     if s.rerun or s.mcap:
         meta = run_metadata(config, seed, workdir)
     if s.rerun:
-        from ira.sinks.rerun_sink import RerunSink
+        from ira.sinks.rerun_sink import Layout, RerunSink
 
         props = {k: meta[k] for k in ("commit", "seed", "started")}
         props["app"] = app_id
-        sinks.append(RerunSink(workdir, app_id, s.render.jpeg_quality,
-                               s.probes.num if hooks.wants_probes else 0, scene_source=hooks,
+        layout = Layout.of(config, s.probes.num if hooks.wants_probes else 0)
+        sinks.append(RerunSink(workdir, app_id, s.render.jpeg_quality, layout, scene_source=hooks,
                                properties=props))
     if s.mcap:
         from ira.sinks.mcap_sink import McapSink

@@ -83,44 +83,68 @@ EPISODE = "eval/episode_0"  # the recorded episode the Evaluation tab shows
 @dataclasses.dataclass(frozen=True)
 class Plot:
     """One time-series view: its series (entity path, legend name) in colour order, a glob
-    of further entities (coloured after them as they appear), the legend's corner, and the
-    algorithms whose metrics it shows if only some log them (empty: all)."""
+    of further entities (coloured after them as they appear), the legend's corner, the
+    run tags (`Layout`) of the runs that log its metrics (empty: every run), and titles for
+    runs with a given tag (the first that matches; `name` otherwise)."""
 
     name: str
     series: tuple[tuple[str, str], ...]
     extra: str | None = None
     legend: str = "LeftTop"
     only: tuple[str, ...] = ()
+    names: tuple[tuple[str, str], ...] = ()
+
+    def shown(self, tags: frozenset[str]) -> bool:
+        return not self.only or bool(tags.intersection(self.only))
+
+    def title(self, tags: frozenset[str]) -> str:
+        return next((name for tag, name in self.names if tag in tags), self.name)
 
 
 TRAINING = (
     Plot("Returns", (("eval/return", "evaluation return (mean)"),
                      ("train/episode_return", "training episode return")), legend="RightBottom"),
-    Plot("Critic loss = TD + RDE", (("train/critic_loss", "critic loss"),
-                                    ("train/td_loss", "TD"), ("train/rde_loss", "RDE"),
-                                    ("train/infonce_loss", "InfoNCE"),
-                                    ("train/peer_loss", "PEER"),
-                                    ("train/value_loss", "PPO value loss")), legend="LeftTop"),
-    Plot("Actor loss = -Q + GAG", (("train/actor_loss", "actor loss"),
-                                   ("train/actor_q_loss", "-Q"), ("train/gag_loss", "GAG"),
-                                   ("train/policy_loss", "PPO policy loss")),
-         legend="LeftBottom"),
-    Plot("Policy (SAC, MBPO, PPO): entropy, temperature, KL", (
+    Plot("Critic loss (TD)", (("train/critic_loss", "critic loss"),
+                              ("train/td_loss", "TD"), ("train/rde_loss", "RDE"),
+                              ("train/infonce_loss", "InfoNCE"),
+                              ("train/peer_loss", "PEER"),
+                              ("train/value_loss", "PPO value loss")), legend="LeftTop",
+         names=(("rde", "Critic loss = TD + RDE"), ("infonce", "Critic loss = TD + InfoNCE"),
+                ("peer", "Critic loss = TD + PEER"), ("sac", "Critic loss (soft TD)"),
+                ("mbpo", "Critic loss (soft TD, real and model data)"),
+                ("ppo", "Value loss"))),
+    Plot("Actor loss = -Q", (("train/actor_loss", "actor loss"),
+                             ("train/actor_q_loss", "-Q"), ("train/gag_loss", "GAG"),
+                             ("train/policy_loss", "PPO policy loss")),
+         legend="LeftBottom",
+         names=(("best_of_k", "Actor loss = -Q + GAG"),
+                ("nearest", "Actor loss = -Q + pull to the nearest action"),
+                ("sac", "Actor loss = alpha log pi - min Q"),
+                ("mbpo", "Actor loss = alpha log pi - min Q"),
+                ("ppo", "Policy loss (clipped surrogate)"))),
+    Plot("Policy: entropy and temperature", (
         ("train/entropy", "entropy"), ("train/alpha", "SAC temperature"),
         ("train/temperature_loss", "SAC temperature loss"),
         ("train/approx_kl", "PPO approx. KL"), ("train/clip_fraction", "PPO clip fraction"),
-        ("train/explained_variance", "PPO explained variance")), legend="LeftTop",
-         only=("sac", "mbpo", "ppo")),
+        ("train/explained_variance", "PPO explained variance"),
+        ("train/std", "PPO action std")), legend="LeftTop",
+         only=("sac", "mbpo", "ppo"),
+         names=(("ppo", "Policy: entropy, action std, KL, clipping"),)),
     Plot("Q means", (("train/q1", "Q1 (batch)"), ("train/q2", "Q2 (batch)"),
                      ("train/target_q", "TD target"), ("eval/q_mean", "eval min-Q"),
                      ("eval/mc_return_mean", "eval MC return"),
-                     ("ira/neighbour_q_mean", "neighbours' target-Q")), legend="RightBottom"),
+                     ("ira/neighbour_q_mean", "neighbours' target-Q"),
+                     ("train/value_mean", "PPO value (batch)")), legend="RightBottom",
+         names=(("ppo", "Values"),)),
     Plot("Q - MC return (evaluation)", (
         ("eval/head_gap", "over steps with a complete return"),
-        ("eval/overestimation", "over the whole episode")), legend="RightTop"),
-    Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop"),
-    Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop"),
-    Plot("MBPO: dynamics model and rollouts", (), extra="mbpo/", legend="RightTop"),
+        ("eval/overestimation", "over the whole episode")), legend="RightTop",
+         names=(("ppo", "Value - MC return (evaluation)"),)),
+    Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop",
+         only=("retrieval",)),
+    Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop", only=("alh",)),
+    Plot("MBPO: dynamics model and rollouts", (), extra="mbpo/", legend="RightTop",
+         only=("mbpo",)),
 )
 EVALUATION = (
     Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend="LeftTop"),
@@ -129,6 +153,49 @@ EVALUATION = (
                             (f"{EPISODE}/mc_return", "MC return")),
          extra=f"{EPISODE}/q/", legend="LeftBottom"),
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """What a run's recording holds, so that its default layout shows only views it fills.
+
+    tags: the run's algorithm name and learner (`configlib.AlgorithmSpec.learner`), and for
+    the algorithms that retrieve "retrieval", their anchor ("best_of_k" for IRA's family,
+    "nearest" for NNTD3) and IRA's critic term ("rde" or "infonce"), "peer" for PEER;
+    num_probes: probe columns (0: no Probes tab); episode: a replayed episode alone (no
+    training curves, no probes)."""
+
+    tags: frozenset[str] = frozenset({"ira", "td3", "retrieval", "best_of_k", "rde"})
+    num_probes: int = 0
+    episode: bool = False
+
+    @classmethod
+    def of(cls, config, num_probes: int) -> Layout:
+        """The layout of a run with this (resolved) config; `config` may be a ConfigDict or
+        the dict of a run's config.json."""
+        from ml_collections import config_dict
+
+        from ira import configlib
+
+        if not isinstance(config, config_dict.ConfigDict):
+            config = config_dict.ConfigDict(config)
+        spec = configlib.spec_of(config)
+        tags = {config.algorithm, spec.learner}
+        if spec.retrieval:
+            tags |= {"retrieval", spec.anchor}
+            if spec.anchor == "best_of_k" and config.ira.representation != "none":
+                tags.add(config.ira.representation)
+        if spec.peer:
+            tags.add("peer")
+        # PPO keeps no replay buffer, so nothing is probed.
+        return cls(frozenset(tags), 0 if spec.learner == "ppo" else num_probes)
+
+    @property
+    def ranks(self) -> bool:
+        """Whether probes carry the neighbours' target-Q, a_opt and a_sub (IRA's family)."""
+        return "best_of_k" in self.tags
+
+
 # Eye of the 3D view: orbiting world/focus (the torso) from the side, slightly above.
 EYE_OFFSET = np.array([1.0, -4.0, 1.0])
 EYE_TARGET = np.array([0.0, 0.0, 0.5])
@@ -140,23 +207,49 @@ def _whole_timeline() -> rrb.TimeAxis:
                                                 end=rrb.TimeRangeBoundary.infinite()))
 
 
-def _plot_view(plot: Plot) -> rrb.TimeSeriesView:
+def _plot_view(plot: Plot, tags: frozenset[str] = frozenset()) -> rrb.TimeSeriesView:
     contents = [f"/{path}" for path, _ in plot.series]
     if plot.extra:
         contents.append(f"/{plot.extra}**")
         contents += [f"- /{path}" for other in TRAINING + EVALUATION if other is not plot
                      for path, _ in other.series if path.startswith(plot.extra)]
-    return rrb.TimeSeriesView(name=plot.name, contents=contents, axis_x=_whole_timeline(),
+    return rrb.TimeSeriesView(name=plot.title(tags), contents=contents,
+                              axis_x=_whole_timeline(),
                               plot_legend=rrb.PlotLegend(corner=plot.legend))
 
 
-def blueprint(num_probes: int, active_tab: int | None = None) -> rrb.Blueprint:
-    """The default layout: training curves, the evaluation rollout, the retrieval probes
-    (tabs 0, 1, 2; `active_tab` opens another than the first).
+def _probe_column(j: int, layout: Layout) -> rrb.Vertical:
+    """The views of probe state j: the retrieved neighbours and pi against a_opt / a_sub
+    for the algorithms that retrieve, pi and Q(s, pi(s)) for the others."""
+    p = f"/probes/p{j}"
+    hidden = rrb.PlotLegend(visible=False)
+    if "retrieval" not in layout.tags:
+        return rrb.Vertical(
+            rrb.TimeSeriesView(name=f"p{j}: pi(s); colour = action dim",
+                               contents=[f"{p}/action/**"], axis_x=_whole_timeline(),
+                               plot_legend=hidden),
+            rrb.TimeSeriesView(name=f"p{j}: Q(s, pi(s)), one line per critic",
+                               contents=[f"{p}/q_pi"], axis_x=_whole_timeline(),
+                               plot_legend=hidden))
+    views = [rrb.BarChartView(name=f"p{j}: neighbour distances",
+                              origin=f"{p}/neighbours/distance", plot_legend=hidden)]
+    if layout.ranks:
+        views.append(rrb.BarChartView(name=f"p{j}: neighbour target-Q",
+                                      origin=f"{p}/neighbours/target_q", plot_legend=hidden))
+    label = "a_opt, a_sub" if layout.ranks else "the nearest neighbour"
+    views.append(rrb.TimeSeriesView(name=f"p{j}: pi (wide) vs {label}; colour = action dim",
+                                    contents=[f"{p}/action/**"], axis_x=_whole_timeline(),
+                                    plot_legend=hidden))
+    return rrb.Vertical(*views)
+
+
+def blueprint(layout: Layout, active_tab: int | None = None) -> rrb.Blueprint:
+    """The default layout: training curves, the evaluation rollout, the retrieval probes,
+    the log (a replayed episode: the rollout and the log); only the views that the run's
+    algorithm fills (`Layout`); `active_tab` opens another tab than the first.
 
     Every plot spans the whole timeline, the time panel follows the latest data (the file
     opens at its end, not at frame 0 playing), and the 3D view orbits the tracked body."""
-    training = rrb.Grid(*[_plot_view(p) for p in TRAINING], name="Training")
     scene = rrb.Spatial3DView(
         name="Scene (physics)", origin="/world",
         eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=EYE_TARGET +
@@ -175,25 +268,20 @@ def blueprint(num_probes: int, active_tab: int | None = None) -> rrb.Blueprint:
                                plot_legend=rrb.PlotLegend(corner="LeftBottom")),
             row_shares=[3, 2, 2, 2]),
         column_shares=[3, 2], name="Evaluation")
-    probe_views = []
-    for j in range(num_probes):
-        p = f"/probes/p{j}"
-        probe_views.append(rrb.Vertical(
-            rrb.BarChartView(name=f"p{j}: neighbour distances",
-                             origin=f"{p}/neighbours/distance",
-                             plot_legend=rrb.PlotLegend(visible=False)),
-            rrb.BarChartView(name=f"p{j}: neighbour target-Q",
-                             origin=f"{p}/neighbours/target_q",
-                             plot_legend=rrb.PlotLegend(visible=False)),
-            rrb.TimeSeriesView(name=f"p{j}: pi (wide) vs a_opt, a_sub; colour = action dim",
-                               contents=[f"{p}/action/**"], axis_x=_whole_timeline(),
-                               plot_legend=rrb.PlotLegend(visible=False)),
-        ))
-    tabs = [training, evaluation]
-    if probe_views:
-        tabs.append(rrb.Vertical(rrb.Horizontal(*probe_views),
-                                 rrb.TextLogView(name="Probe log", origin="/probes/log"),
-                                 row_shares=[4, 1], name="Probes"))
+    tabs = []
+    if not layout.episode:
+        tags = layout.tags
+        tabs.append(rrb.Grid(*[_plot_view(p, tags) for p in TRAINING if p.shown(tags)],
+                             name="Training"))
+    tabs.append(evaluation)
+    if layout.num_probes and not layout.episode:
+        columns = [_probe_column(j, layout) for j in range(layout.num_probes)]
+        if "retrieval" in layout.tags:  # with the log naming each probe's neighbours
+            tabs.append(rrb.Vertical(rrb.Horizontal(*columns),
+                                     rrb.TextLogView(name="Probe log", origin="/probes/log"),
+                                     row_shares=[4, 1], name="Probes"))
+        else:
+            tabs.append(rrb.Horizontal(*columns, name="Probes"))
     tabs.append(rrb.TextLogView(name="Log", origin="/log"))
     return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active_tab),
                          rrb.TimePanel(timeline="frame", play_state="following"),
@@ -224,17 +312,19 @@ def series_styles(values_by_path: dict[str, int]) -> dict[str, tuple[list, list[
 
 
 class RerunSink(Sink):
-    def __init__(self, workdir: str, app_id: str, jpeg_quality: int, num_probes: int,
+    def __init__(self, workdir: str, app_id: str, jpeg_quality: int, layout: Layout,
                  scene_source=None, properties: dict[str, str] | None = None,
                  single_file: str | None = None):
-        """scene_source: an object whose `.scene` (a `Scene` or None) describes the model, or
+        """layout: what the run logs (`Layout.of(config, probes)`), for the default layout;
+        scene_source: an object whose `.scene` (a `Scene` or None) describes the model, or
         whose `.primitives` (a list of `scene.Primitive`) are drawn instead (replays);
-        single_file: write exactly this .rrd instead of the workdir's segments (tools)."""
+        single_file: write exactly this .rrd, a replayed episode, instead of the workdir's
+        segments (tools)."""
         self.workdir = workdir
         self.single_file = single_file
         self.app_id = app_id
         self.jpeg_quality = jpeg_quality
-        self.num_probes = num_probes
+        self.layout = dataclasses.replace(layout, episode=True) if single_file else layout
         self.scene_source = scene_source
         self.properties = properties or {}
         existing = segments(workdir) if single_file is None else []
@@ -428,8 +518,7 @@ class RerunSink(Sink):
             rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
 
     def _blueprint(self) -> rrb.Blueprint:
-        # A replayed episode (single_file) has no training curves: open on it.
-        return blueprint(self.num_probes, active_tab=1 if self.single_file else None)
+        return blueprint(self.layout)
 
     def probe(self, clock: Clock, data: dict[str, Any]) -> None:
         """data: pi [P, A], q_pi [P, E], and when the algorithm retrieves: distances [P, K],
