@@ -14,6 +14,15 @@ for m in ira td3 td3-d1; do
   cp -r "$src/$m" "$out/runs/cheetah-run/$m"
 done
 [ -d runs/gag/cheetah-run/ira-nogag ] || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
+# step 2's other tasks: the study's IRA (the paper's GAG) and TD3 beside its cells
+for task in walker-walk quadruped-run; do
+  [ -d "runs/gag/$task" ] || continue
+  mkdir -p "$out/runs/$task"
+  for m in ira td3; do
+    rm -rf "$out/runs/$task/$m"
+    cp -r "results/study-250k/runs/$task/$m" "$out/runs/$task/$m"
+  done
+done
 rm -rf "$out/runs/cheetah-run/ira-bf16"
 cp -r results/bf16-250k/runs/cheetah-run/ira-bf16 "$out/runs/cheetah-run/ira-bf16"
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
