@@ -491,18 +491,33 @@ def ira_diagnostics(groups, out: str) -> list[list[str]]:
                     for _, panel in DIAGNOSTICS for key, _ in panel}, len(cols))
         if not per_method:
             continue
-        fig, axes = plt.subplots(1, len(DIAGNOSTICS), figsize=(4.2 * len(DIAGNOSTICS), 3.6))
+        # A grid (4 panels a row) with one legend of the methods (colours) in the last
+        # cell; each panel's own legend only says what its line styles are.
+        cols = 4
+        nrows = -(-(len(DIAGNOSTICS) + 1) // cols)
+        fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.4 * nrows), squeeze=False)
+        axes = axes.ravel()
         for ax, (title, panel) in zip(axes, DIAGNOSTICS):
-            for i, (m, (frames, values, seeds)) in enumerate(per_method.items()):
-                for j, (key, label) in enumerate(panel):
-                    ax.plot(frames, values[key], color=f"C{i}", ls=("-", "--", ":")[j],
-                            label=f"{m} (n={seeds}): {label}")
+            for i, (frames, values, _) in enumerate(per_method.values()):
+                for j, (key, _) in enumerate(panel):
+                    ax.plot(frames, values[key], color=f"C{i}", ls=("-", "--", ":")[j], lw=1)
             ax.set_title(title, fontsize=8)
             if "log scale" in title:
                 ax.set_yscale("log")
             ax.set_xlabel("simulator frames", fontsize=8)
-            ax.legend(fontsize=6)
+            ax.tick_params(labelsize=7)
+            if len(panel) > 1:
+                ax.legend(handles=[plt.Line2D([], [], color="0.3", ls=("-", "--", ":")[j],
+                                              label=label)
+                                   for j, (_, label) in enumerate(panel)], fontsize=7)
             ax.grid(alpha=0.3)
+        key_ax = axes[len(DIAGNOSTICS)]
+        key_ax.axis("off")
+        key_ax.legend(handles=[plt.Line2D([], [], color=f"C{i}", label=f"{m} (n={seeds})")
+                               for i, (m, (_, _, seeds)) in enumerate(per_method.items())],
+                      loc="center", fontsize=8, title="method (seeds)", title_fontsize=8)
+        for ax in axes[len(DIAGNOSTICS) + 1:]:
+            ax.axis("off")
         fig.suptitle(f"{task}: retrieval diagnostics, mean over seeds", fontsize=9)
         fig.tight_layout()
         fig.savefig(os.path.join(out, f"diagnostics_{task}.png"), dpi=110)
