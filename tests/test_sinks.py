@@ -211,10 +211,11 @@ def test_blueprint_opens_on_the_whole_run(run):
     names = {comps[p]["ViewBlueprint:display_name"][0] for p in plots}
     # IRA's Training tab (only the views it fills), Evaluation (3), one per probe (4).
     assert names >= {"Returns", "Critic loss = TD + RDE", "Actor loss = -Q + GAG", "Q means",
-                     "Q - MC return (evaluation)", "mu and retrieval"}
+                     "Q - MC return (evaluation)", "mu and retrieval",
+                     "GAG against the policy gradient"}
     assert not names & {"ALH: hypothesis model", "MBPO: dynamics model and rollouts",
                         "Policy: entropy and temperature"}
-    assert len(plots) == 6 + 3 + 4
+    assert len(plots) == 7 + 3 + 4
     for p in plots:
         assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
         legend = comps[f"{p}/PlotLegend"]  # in a corner the data leaves free, or hidden

@@ -142,6 +142,12 @@ TRAINING = (
          names=(("ppo", "Value - MC return (evaluation)"),)),
     Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop",
          only=("retrieval",)),
+    Plot("GAG against the policy gradient", (
+        ("ira/gag_grad_ratio", "||dGAG/da|| / ||dQ1/da|| (median over states)"),
+        ("ira/gag_cosine", "cosine of GAG's pull and Q ascent"),
+        ("ira/opt_gain", "Q'(s, a_opt) - Q'(s, pi(s))")), legend="RightTop",
+         only=("retrieval",), names=(("nearest", "The pull to the nearest action against "
+                                                 "the policy gradient"),)),
     Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop", only=("alh",)),
     Plot("MBPO: dynamics model and rollouts", (), extra="mbpo/", legend="RightTop",
          only=("mbpo",)),
