@@ -117,6 +117,13 @@ def test_report_leaves_out_an_ablation_not_the_tasks(tmp_path):
     assert "tasks: cheetah-run, walker-walk;" in texts[0]
     assert "methods left out (not run on every task): ira-nogag" in texts[0]
     assert "| ira-nogag |" not in texts[0]
+    # The best mark goes to the best mean of the task, in the average's scope or not:
+    # ira-nogag (score (50 + 90) / 2) on cheetah-run, ira ((50 + 60.5) / 2) on walker-walk.
+    table = (tmp_path / "report0" / "table.md").read_text().splitlines()
+    (cheetah,) = [r for r in table if r.startswith("| cheetah-run")]
+    (walker,) = [r for r in table if r.startswith("| walker-walk")]
+    assert cheetah.count("**") == 1 and "70.0 +- 0.0 (n=2) **" in cheetah
+    assert walker.count("**") == 1 and "55.2 +- 0.2 (n=2) **" in walker
 
 
 def test_report_overestimation_methods(tmp_path):

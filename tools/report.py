@@ -197,13 +197,14 @@ def score_table(groups) -> tuple[list[str], list[list[str]], dict[str, float]]:
         means = {m: np.mean([r.score() for r in groups[task][m]]) for m in groups[task]}
         inside = [means[m] for m in scope if m in means]
         lo, hi = (min(inside), max(inside)) if inside else (0.0, 0.0)
+        top = max(means.values())  # the best of every method run here, in scope or not
         row = [task]
         for m in methods:
             if m not in groups[task]:
                 row.append("-")
                 continue
             scores = [r.score() for r in groups[task][m]]
-            best = " **" if means[m] == hi and len(means) > 1 else ""
+            best = " **" if means[m] == top and len(means) > 1 else ""
             row.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f} (n={len(scores)})"
                        f"{best}")
             if task in complete and m in scope:
