@@ -206,6 +206,10 @@ def activate(blueprint, app_id: str, recording_id: str, grpc: int) -> None:
     rec.disconnect()
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -225,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     rerun_cli = os.path.join(os.path.dirname(sys.executable), "rerun")
+    # SIGTERM (a timeout, a kill) unwinds like Ctrl-C, so the `finally`s below stop the
+    # viewer server and Chromium (their own sessions, which a signal to us does not reach).
+    signal.signal(signal.SIGTERM, _interrupt)
     browser = None
     try:
         is_mcap = args.path.endswith(".mcap")
@@ -270,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     except ToolError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: the viewer server and chromium are stopped", file=sys.stderr)
+        return 130
     finally:
         if browser is not None:
             browser.close()
