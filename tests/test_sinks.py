@@ -213,7 +213,7 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert names >= {"Returns", "Critic loss = TD + RDE", "Actor loss = -Q + GAG", "Q means",
                      "Q - MC return (evaluation)", "mu and retrieval",
                      "GAG against the policy gradient"}
-    assert not names & {"ALH: hypothesis model", "MBPO: dynamics model and rollouts",
+    assert not names & {"ALH: hypothesis model", "MBPO: rollouts",
                         "Policy: entropy and temperature"}
     assert len(plots) == 7 + 3 + 4
     for p in plots:
@@ -252,8 +252,9 @@ def query_matches(queries, entity) -> bool:
             and not any(hit(q[2:]) for q in queries if q.startswith("- ")))
 
 
-# Logged but no curve by design: counters and settings.
+# Logged but no curve by design: counters, settings and MBPO's elite indices.
 UNPLOTTED = {"/train/episode", "/train/epochs", "/train/lr", "/train/return_scale"}
+UNPLOTTED_PREFIXES = ("/mbpo/elite_",)
 ALGORITHM_RUNS = {
     "ira": {}, "td3": {}, "ddpg": {}, "nntd3": {}, "peer": {},
     "alh": {"alh.hidden": (16, 16), "alh.hypothesis_dim": 4},
@@ -288,7 +289,8 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
     empty = [name for name, q in views if not any(query_matches(q, e) for e in entities)]
     assert not empty, f"{algorithm}: views without data: {empty}"
     unshown = {e for e in entities if e.startswith(("/train/", "/ira/", "/alh/", "/mbpo/"))
-               and not any(query_matches(q, e) for _, q in views)} - UNPLOTTED
+               and not any(query_matches(q, e) for _, q in views)
+               and not e.startswith(UNPLOTTED_PREFIXES)} - UNPLOTTED
     assert not unshown, f"{algorithm}: logged but in no view: {sorted(unshown)}"
     logs = {c["ViewBlueprint:space_origin"][0] for _, c in blueprint_rows(segs[0])
             if c.get("ViewBlueprint:class_identifier") == ["TextLog"]}

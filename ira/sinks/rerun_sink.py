@@ -149,8 +149,22 @@ TRAINING = (
          only=("retrieval",), names=(("nearest", "The pull to the nearest action against "
                                                  "the policy gradient"),)),
     Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop", only=("alh",)),
-    Plot("MBPO: dynamics model and rollouts", (), extra="mbpo/", legend="RightTop",
+    # MBPO's metrics differ in scale by 1e5 (MSE ~0.1, buffer sizes ~1e5): a view per scale.
+    Plot("MBPO: dynamics model error (elites)", (("mbpo/holdout_mse", "held-out MSE"),
+                                                 ("mbpo/train_mse", "training MSE")),
+         legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: model NLL and log-variance bounds", (
+        ("mbpo/holdout_nll", "held-out NLL"), ("mbpo/train_nll", "training NLL"),
+        ("mbpo/max_log_var", "max log-variance (mean)"),
+        ("mbpo/min_log_var", "min log-variance (mean)")), legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: rollouts", (("mbpo/rollout_length", "rollout length k"),
+                            ("mbpo/model_reward_mean", "model reward (mean)")),
+         legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: epochs per model fit", (("mbpo/model_epochs", "epochs"),), legend="RightTop",
          only=("mbpo",)),
+    Plot("MBPO: data", (("mbpo/model_buffer_size", "model buffer (transitions)"),
+                        ("mbpo/transitions", "real transitions fitted on")),
+         legend="LeftTop", only=("mbpo",)),
 )
 EVALUATION = (
     Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend="LeftTop"),
