@@ -20,6 +20,8 @@ from ira.sinks import mcap_sink, scene, settings
 from ira.sinks.rerun_sink import segments
 
 from .helpers import ROOT, tiny_config
+from .test_alh import SMALL as ALH_SMALL
+from .test_mbpo import SMALL as MBPO_SMALL
 
 # A tiny IRA run: evaluations at steps 100 and 200 (rendered at the first only, as
 # render.every_evals=2), checkpoints at 100 and 200, 25-step episodes on cartpole.
@@ -256,14 +258,9 @@ def query_matches(queries, entity) -> bool:
 UNPLOTTED = {"/train/episode", "/train/epochs", "/train/lr", "/train/return_scale"}
 UNPLOTTED_PREFIXES = ("/mbpo/elite_",)
 ALGORITHM_RUNS = {
-    "ira": {}, "td3": {}, "ddpg": {}, "nntd3": {}, "peer": {},
-    "alh": {"alh.hidden": (16, 16), "alh.hypothesis_dim": 4},
-    "sac": {},
+    "ira": {}, "td3": {}, "ddpg": {}, "nntd3": {}, "peer": {}, "sac": {},
+    "alh": ALH_SMALL, "mbpo": MBPO_SMALL,
     "ppo": {"ppo.rollout_steps": 64, "ppo.minibatches": 2, "ppo.epochs": 1},
-    "mbpo": {"mbpo.ensemble_size": 4, "mbpo.num_elites": 2, "mbpo.model_hidden": (8, 8),
-             "mbpo.model_weight_decay": (1e-3, 2e-3, 3e-3), "mbpo.model_batch_size": 16,
-             "mbpo.rollout_batch_size": 40, "mbpo.model_train_freq": 50,
-             "mbpo.epoch_length": 100, "mbpo.max_holdout": 30},
 }
 
 

@@ -158,17 +158,14 @@ def recordings(path: str) -> list[str]:
     return [path]
 
 
-def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str
+def run_blueprints(files: list[str], tabs: list[str] | None, tmp: str, app_id: str
                    ) -> list[tuple[str, str, object]]:
     """(tab name, .rbl path, blueprint) per tab of the run's default blueprint, that tab
     active."""
     import rerun.blueprint as rrb
-    from rerun.chunk import RrdReader
 
     from ira.sinks import rerun_sink
 
-    reader = RrdReader(files[0])
-    app_id = reader.recordings()[0].application_id
     config = os.path.join(os.path.dirname(os.path.abspath(files[0])), "config.json")
     if not os.path.exists(config):  # not a run's recording: its own blueprint, one shot
         return [("viewer", "", None)]
@@ -240,16 +237,16 @@ def main(argv: list[str] | None = None) -> int:
             raise ToolError(f"{args.path}: no such file")
         os.makedirs(args.out, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix="ira-shots-")
-        tabs = [("mcap", "", None)] if is_mcap else run_blueprints(
-            files, args.tabs.split(",") if args.tabs else None, tmp)
-        browser = Browser(width, height)
-        print(f"chromium WebGL: {browser.webgl()}", file=sys.stderr)
         app_id = recording_id = None
         if not is_mcap:
             from rerun.chunk import RrdReader
 
             first = RrdReader(files[0]).recordings()[0]
             app_id, recording_id = first.application_id, first.recording_id
+        tabs = [("mcap", "", None)] if is_mcap else run_blueprints(
+            files, args.tabs.split(",") if args.tabs else None, tmp, app_id)
+        browser = Browser(width, height)
+        print(f"chromium WebGL: {browser.webgl()}", file=sys.stderr)
         for name, rbl, tab in tabs:
             t0 = time.time()
             web, grpc = free_port(), free_port()
