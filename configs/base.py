@@ -57,12 +57,14 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.agent.exploration_noise = 0.1  # std of the Gaussian added to pi(s) while acting
     c.agent.replay_size = 1_000_000
     # torch: the update in PyTorch (agent.py, the reference); native: the same update on the
-    # CPU in ira/_update.c (ira/native_update.py; 1.4-1.8x faster; not for PEER or InfoNCE).
+    # CPU in ira/_update.c (ira/native_update.py; 1.4-2.3x faster by algorithm, README; not
+    # for IRA(CL)'s InfoNCE or PPO, which are refused at start-up).
     c.agent.backend = "torch"
     # fp32 | bf16: the native update's wide matrix products in bf16 with fp32 accumulation
-    # (AMX; 1.2-1.7x faster per update); weights, Adam, losses, targets and the precision-
-    # sensitive products stay fp32 (bench/README.md). Refused on a CPU without bf16 matrix
-    # instructions. The torch backend is fp32 only.
+    # (AMX; 1.45-2.2x faster per update, bench/update_bf16.log); weights, Adam, losses,
+    # targets and the precision-sensitive products stay fp32 (bench/README.md). Not shown to
+    # learn the same over whole runs (results/bf16-250k/), hence not the default. Refused on
+    # a CPU without bf16 matrix instructions. The torch backend is fp32 only.
     c.agent.precision = "fp32"
 
     # IRA (also used by nntd3 for its anchor). Ignored by td3, ddpg and peer.

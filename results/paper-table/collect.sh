@@ -20,6 +20,11 @@ for task in cheetah-run walker-walk; do
     cp -r "results/study-250k/runs/$task/$m" "$out/runs/$task/$m"
   done
 done
-# report/: the runs with all 250k frames; PPO's 1M-frame runs are cut at 250k (--frames).
+# report/: the runs with all 250k frames (MBPO's 100k-frame runs are left out); PPO's 1M-frame runs
+# are cut at 250k (--frames).
 .venv/bin/python tools/report.py "$out/runs" results/baselines/runs/*/ppo --out "$out/report" \
   --at 100000,250000 --min_frames 250000 --frames 250000
+# report-100k/: every column of the paper's table at 100k frames, where MBPO's runs end: the
+# 250k-frame runs cut at 100k (--frames), with SAC's (results/baselines/) beside MBPO's.
+.venv/bin/python tools/report.py "$out/runs" results/baselines/runs/*/ppo results/baselines/runs/*/sac \
+  --out "$out/report-100k" --at 50000,100000 --min_frames 100000 --frames 100000
