@@ -9,10 +9,15 @@ src=results/study-250k/runs/cheetah-run
 mkdir -p "$out/runs/cheetah-run"
 # ira-nogag is not copied: its seed 0 is in runs/gag (reused there, reuse_check.log) beside
 # step 2's seeds 1 and 2.
-for m in ira td3 td3-d1; do
+for m in ira td3; do
   rm -rf "$out/runs/cheetah-run/$m"
   cp -r "$src/$m" "$out/runs/cheetah-run/$m"
 done
+# The study's one-seed TD3 d = 1 ran on the PyTorch update: `td3-d1-torch` here, apart from
+# step 2's native `td3-d1` cells (same directory name in runs/gag; copied above).
+rm -rf "$out/runs/cheetah-run/td3-d1-torch"
+cp -r "$src/td3-d1" "$out/runs/cheetah-run/td3-d1-torch"
+[ -d runs/gag/cheetah-run/td3-d1 ] || rm -rf "$out/runs/cheetah-run/td3-d1"
 [ -d runs/gag/cheetah-run/ira-nogag ] || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
 # step 2's other tasks: the study's IRA (the paper's GAG) and TD3 beside its cells
 for task in walker-walk quadruped-run; do
