@@ -3,8 +3,8 @@ path's numbers must not change").
 
   python bench/fp32_bitcheck.py [--base 3731f25] [--precision bf16]
 
-Runs six native fp32 updates of TD3 (d = 2), IRA (RDE at pi(s) and at the replayed action)
-and NNTD3 from the same seeds and batches (tests/test_native_update.py's helpers, hidden 64)
+Runs six native fp32 updates of TD3 (d = 2), IRA (RDE at pi(s) and at the replayed action),
+NNTD3, DDPG and PEER from the same seeds and batches (tests/test_native_update.py's helpers, hidden 64)
 in this tree and in `git archive BASE` (each in its own process, its own kernel build),
 and compares the four parameter vectors bit for bit. `--precision bf16` does the same for
 the bf16 update on MKL's path, on a CPU without amx_bf16 simulated through $IRA_CPUINFO
@@ -19,7 +19,8 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CASES = [("td3", {"policy_delay": 2}, None), ("ira", {}, None),
-         ("ira", {}, {"rde_action": "replay", "k": 3}), ("nntd3", {}, None)]
+         ("ira", {}, {"rde_action": "replay", "k": 3}), ("nntd3", {}, None),
+         ("ddpg", {}, None), ("peer", {}, None)]
 SNIPPET = r"""
 import sys, torch
 sys.path.insert(0, sys.argv[1])
