@@ -17,7 +17,6 @@ done
 # step 2's native `td3-d1` cells (same directory name in runs/gag; copied above).
 rm -rf "$out/runs/cheetah-run/td3-d1-torch"
 cp -r "$src/td3-d1" "$out/runs/cheetah-run/td3-d1-torch"
-[ -d runs/gag/cheetah-run/td3-d1 ] || rm -rf "$out/runs/cheetah-run/td3-d1"
 [ -d runs/gag/cheetah-run/ira-nogag ] || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
 # step 2's other tasks: the study's IRA (the paper's GAG) and TD3 beside its cells
 for task in walker-walk quadruped-run; do
