@@ -42,6 +42,10 @@ class Batch:
     discount: torch.Tensor
     next_obs: torch.Tensor
 
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        """The fields in order, uncopied (dataclasses.astuple deep-copies every tensor)."""
+        return (self.obs, self.action, self.reward, self.discount, self.next_obs)
+
 
 class ReplayBuffer:
     """Ring buffer of transitions (s, a, r, discount, s'), preallocated as float32 tensors."""
@@ -128,7 +132,7 @@ class ReplayBuffer:
         )
         if torch.device(device).type != "cpu":
             batch = Batch(*(t.to(device, non_blocking=True)
-                            for t in dataclasses.astuple(batch)))
+                            for t in batch.tensors()))
         return batch
 
     def state_dict(self) -> dict:

@@ -28,7 +28,6 @@ bit-identical. Shapes: E members, N rows, O obs dims, A action dims, D = 1 + O o
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
@@ -346,8 +345,7 @@ class MBPOAgent(SACAgent):
         if n_real == batch_size:
             return real
         fake = self.model_buffer.sample(batch_size - n_real, device)
-        return Batch(*(torch.cat((r, f)) for r, f in zip(dataclasses.astuple(real),
-                                                         dataclasses.astuple(fake))))
+        return Batch(*(torch.cat((r, f)) for r, f in zip(real.tensors(), fake.tensors())))
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
