@@ -31,3 +31,13 @@ rm -rf "$out/runs/cheetah-run/ira-bf16"
 cp -r results/bf16-250k/runs/cheetah-run/ira-bf16 "$out/runs/cheetah-run/ira-bf16"
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
   --min_frames 250000
+# Step 2's comparison alone (the issue's IQM over tasks): the five cells run on every task of
+# step 2, so that rliable's aggregate covers every task that has them all.
+step2=()
+for task in cheetah-run walker-walk quadruped-run; do
+  for m in ira td3 ira-grad-mu0.03 ira-nogag td3-d1; do
+    [ -d "$out/runs/$task/$m" ] && step2+=("$out/runs/$task/$m")
+  done
+done
+.venv/bin/python tools/report.py "${step2[@]}" --out "$out/report-step2" --at 100000,250000 \
+  --min_frames 250000
