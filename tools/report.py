@@ -6,9 +6,10 @@ Finds every run below the given roots (a directory holding config.json and evals
 groups them by task (domain-task) and method (the run directory's parent name, e.g. `td3`,
 `ira`, `ira-k5`), and writes to --out:
 
-- table.md / table.csv: per task, mean +- std over seeds of each run's score (the mean of its
-  last 10 evaluations, the paper's protocol), and the 100-scaled min-max normalised average
-  across the methods shown (the paper's "Avg (normalized)" row);
+- table.md / table.csv: per task, mean +- std over seeds (np.std, ddof = 0, throughout) of
+  each run's score (the mean of its last 10 evaluations, the paper's protocol), and the
+  100-scaled min-max normalised average across the methods shown (the paper's
+  "Avg (normalized)" row);
 - aggregates.md / aggregates.png: rliable's IQM, mean and median with 95% stratified
   bootstrap confidence intervals over tasks and seeds (returns / 1000, dm_control's scale).
   The normalised average and the aggregates use only the tasks that every method has runs
@@ -581,7 +582,8 @@ def main() -> None:
     ah, ar = at_frames_table(groups, at)
     at_text = markdown(ah, ar)
     at_intro = ("Evaluation return (mean of 10 episodes) at these simulator frames; mean +- "
-                "std over seeds.\n\n")
+                "std over seeds (np.std, ddof = 0: with 3 seeds the sample std is 1.22x it)."
+                "\n\n")
     with open(os.path.join(a.out, "at_frames.md"), "w") as f:
         f.write(at_intro + at_text)
     print(at_text)
@@ -589,7 +591,7 @@ def main() -> None:
     header, rows, _ = score_table(groups)
     table = markdown(header, rows)
     score_intro = ("Score: mean of each run's last 10 evaluations (the paper's protocol); "
-                   f"{score_span(runs)}; mean +- std over seeds; ** marks the best mean per "
+                   f"{score_span(runs)}; mean +- std over seeds (np.std, ddof = 0); ** marks the best mean per "
                    "task.\n\n")
     with open(os.path.join(a.out, "table.md"), "w") as f:
         f.write(score_intro + table)
