@@ -591,8 +591,8 @@ def main() -> None:
     header, rows, _ = score_table(groups)
     table = markdown(header, rows)
     score_intro = ("Score: mean of each run's last 10 evaluations (the paper's protocol); "
-                   f"{score_span(runs)}; mean +- std over seeds (np.std, ddof = 0); ** marks the best mean per "
-                   "task.\n\n")
+                   f"{score_span(runs)}; mean +- std over seeds (np.std, ddof = 0); "
+                   "** marks the best mean per task.\n\n")
     with open(os.path.join(a.out, "table.md"), "w") as f:
         f.write(score_intro + table)
     with open(os.path.join(a.out, "table.csv"), "w", newline="") as f:
