@@ -4,8 +4,8 @@ path's numbers must not change").
   python bench/fp32_bitcheck.py [--base 3731f25] [--precision bf16]
 
 Runs six native fp32 updates of TD3 (d = 2), IRA (RDE at pi(s) and at the replayed action),
-NNTD3, DDPG and PEER from the same seeds and batches (tests/test_native_update.py's helpers, hidden 64)
-in this tree and in `git archive BASE` (each in its own process, its own kernel build),
+NNTD3, DDPG and PEER from the same seeds and batches (tests/test_native_update.py's helpers,
+hidden 64) in this tree and in `git archive BASE` (each in its own process, its own kernel build),
 and compares the four parameter vectors bit for bit. `--precision bf16` does the same for
 the bf16 update on MKL's path, on a CPU without amx_bf16 simulated through $IRA_CPUINFO
 (AVX512-BF16 only): the path whose numbers the AMX code must leave unchanged.
