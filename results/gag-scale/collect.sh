@@ -17,7 +17,10 @@ done
 # step 2's native `td3-d1` cells (same directory name in runs/gag; copied above).
 rm -rf "$out/runs/cheetah-run/td3-d1-torch"
 cp -r "$src/td3-d1" "$out/runs/cheetah-run/td3-d1-torch"
-[ -d runs/gag/cheetah-run/ira-nogag ] || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
+# (Only where neither runs/gag nor results/ has it: a new machine's runs/ holds only the runs
+# of its own sessions, and results/ keeps the three seeds.)
+[ -d runs/gag/cheetah-run/ira-nogag ] || [ -d "$out/runs/cheetah-run/ira-nogag" ] \
+  || cp -r "$src/ira-nogag" "$out/runs/cheetah-run/ira-nogag"
 # step 2's other tasks: the study's IRA (the paper's GAG) and TD3 beside its cells
 for task in walker-walk quadruped-run; do
   [ -d "runs/gag/$task" ] || continue
@@ -40,4 +43,12 @@ for task in cheetah-run walker-walk quadruped-run; do
   done
 done
 .venv/bin/python tools/report.py "${step2[@]}" --out "$out/report-step2" --at 100000,250000 \
+  --min_frames 250000
+# Step 3, the mu grid on cheetah-run: no GAG (mu 0), `grad` at mu 0.01, 0.03 and 0.1, the
+# paper's GAG (fp32 study) and TD3 with d = 1 (native).
+step3=()
+for m in ira-nogag ira-grad-mu0.01 ira-grad-mu0.03 ira-grad-mu0.1 ira td3-d1; do
+  [ -d "$out/runs/cheetah-run/$m" ] && step3+=("$out/runs/cheetah-run/$m")
+done
+.venv/bin/python tools/report.py "${step3[@]}" --out "$out/report-step3" --at 100000,250000 \
   --min_frames 250000
