@@ -52,3 +52,4 @@ for m in ira-nogag ira-grad-mu0.01 ira-grad-mu0.03 ira-grad-mu0.1 ira td3-d1; do
 done
 .venv/bin/python tools/report.py "${step3[@]}" --out "$out/report-step3" --at 100000,250000 \
   --min_frames 250000
+.venv/bin/python results/gag-scale/mu_sensitivity.py > /dev/null
