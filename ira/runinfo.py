@@ -38,6 +38,29 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def cpu() -> str:
+    """The CPU's model and the instructions the native update's speed and its bf16 path
+    depend on, e.g. "AMD EPYC (avx2)" or "Intel(R) Xeon(R) Platinum 8480+ (avx512f
+    avx512_bf16 amx_bf16)": runs on two machines can differ in float rounding (BLAS kernels)
+    and in speed, so a run records where it ran."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    wanted = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    if "avx512f" in wanted:
+        wanted.remove("avx2")
+    return f"{model} ({' '.join(wanted)})" if wanted else model
+
+
 def command(drop: tuple[str, ...] = ()) -> str:
     """This process's command line in a form that can be typed again from its directory:
     `python -m ira.main ARGS` for the binary (prefixed with the `./run` wrapper when it
@@ -61,6 +84,7 @@ def metadata(**extra) -> dict:
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "python": platform.python_version(),
         "machine": f"{platform.machine()} {os.cpu_count()} cpus",
+        "cpu": cpu(),
         "packages": package_versions(),
         **extra,
     }
@@ -76,7 +100,7 @@ def earlier_starts(meta_path: str, resumed_at_step: int) -> list[dict]:
     except (OSError, ValueError):
         return []
     starts = list(old.get("earlier_starts", []))
-    starts.append({k: old.get(k) for k in ("commit", "command", "started")})
+    starts.append({k: old.get(k) for k in ("commit", "command", "started", "cpu")})
     starts[-1]["next_start_resumed_at_step"] = resumed_at_step
     return starts
 

@@ -6,6 +6,8 @@ import os
 import pytest
 import torch
 
+from ira import runinfo
+
 from .helpers import flag_overrides, run_binary
 
 
@@ -108,6 +110,7 @@ def test_rerun_resumes_and_a_changed_config_is_refused(td3_run, tmp_path):
     meta = json.loads((workdir / "meta.json").read_text())
     [first] = meta["earlier_starts"]  # the first start's provenance survives the resume
     assert first["commit"] == meta["commit"] and first["next_start_resumed_at_step"] == 400
+    assert first["cpu"] == meta["cpu"] == runinfo.cpu() != ""  # where each start ran
     assert "--config.num_steps=400" in first["command"] and first["started"]
     evals = read_jsonl(workdir / "evals.jsonl")
     assert [e["step"] for e in evals] == [100, 200, 300, 400, 500]
