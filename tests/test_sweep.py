@@ -193,6 +193,9 @@ def test_a_run_locked_by_a_live_process_is_left_alone(tmp_path):
 def test_bad_flags_get_one_line_and_start_nothing(tmp_path, args, message):
     if "sbatch" in message and shutil.which("sbatch"):
         pytest.skip("this machine has Slurm")
+    if "sbatch" in message and "submitit" in MISSING:  # asked for first: the one-line install
+        message = ("error: --backend=slurm needs submitit, which is not installed: pip "
+                   "install -r requirements-cluster.txt")
     p = run_sweep(f"--root={tmp_path}", *GRID, *args)
     assert p.returncode != 0
     assert p.stderr.strip().splitlines() == [message]
