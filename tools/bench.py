@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -41,7 +40,7 @@ sys.path.insert(0, ROOT)
 
 import ira  # noqa: E402,F401
 from configs import base  # noqa: E402
-from ira import configlib  # noqa: E402
+from ira import configlib, runinfo  # noqa: E402
 from ira.agent import Agent  # noqa: E402
 from ira.buffers import ActionBuffer, ReplayBuffer  # noqa: E402
 
@@ -243,7 +242,7 @@ def main() -> None:
     for task in SIZES:
         for kind in dict.fromkeys(base_kind(k) for k in kinds):
             agent, replay, *_ = (setups.get((task, kind + "_bf16")) or
-                                 build(kind + "_bf16", *SIZES[task])) if bf16_ok else (None,)
+                                 build(kind + "_bf16", *SIZES[task])) if bf16_ok else (None, None)
             if agent is not None:
                 products[(task, kind)] = (agent._native, traced_products(agent, replay))
     searches = {t: setups[(t, k)] for t in SIZES for k in kinds if base_kind(k) == "ira"}
@@ -327,8 +326,8 @@ def main() -> None:
                 line += f"; IRA / TD3(d=2) time {i['ms'] / by[(task, 'td3_d2')]['ms']:.2f}x"
             print(line)
     result = {"command": " ".join(["python", *sys.argv]), "matmul_gflops": tput,
-              "threads": torch.get_num_threads(), "machine": platform.processor() or
-              platform.machine(), "load": os.getloadavg(), "rows": rows,
+              "threads": torch.get_num_threads(), "machine": runinfo.cpu(),
+              "load": os.getloadavg(), "rows": rows,
               "floors_bf16": {f"{t} {k}": v for (t, k), v in floors_bf16.items()}}
     if a.retrieval:
         sys.path.insert(0, os.path.join(ROOT, "tools"))
