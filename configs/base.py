@@ -78,8 +78,13 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.ira.alpha = 5e-4  # weight of RDE (Eq. 9) or of InfoNCE
     c.ira.infonce_temperature = 0.1
     c.ira.rde_action = "policy"  # policy: phi(s, pi(s)) as Eq. 9; replay: phi(s, a) (authors' code)
-    c.ira.mu_start = 1.0
-    c.ira.mu_end = 0.1
+    # GAG's mu (Eq. 12), decayed from mu_start to mu_end. None: the algorithm's default,
+    # written resolved to config.json: IRA 0 (GAG off on DMC: the GAG-scale study,
+    # results/gag-scale/, WORKSPACE.md "GAG and the reward scale"); NNTD3's anchor the
+    # paper's 1.0 -> 0.1. A mu_start given alone decays to a tenth of it, so
+    # --config.ira.mu_start=1 is the paper's IRA.
+    c.ira.mu_start = placeholder(float)
+    c.ira.mu_end = placeholder(float)
     c.ira.mu_schedule = "step"  # step | linear | constant | geometric (authors' code)
     c.ira.mu_stages = 10  # for "step"
     # Horizon of the step/linear decay, in updates; None: the updates the run will make,

@@ -19,6 +19,17 @@ class ConfigError(ValueError):
     """A config value is invalid; the message names the field and what to do."""
 
 
+# IRA's GAG on DMC (results/gag-scale/, issue 16; WORKSPACE.md "GAG and the reward
+# scale"): off by default. At the paper's mu (PAPER_MU) it is the one part of IRA with a
+# measured cost there: over cheetah-run, walker-walk and quadruped-run (3 seeds, 250k
+# frames) IRA without GAG has an IQM of 0.477 [0.432, 0.535], the paper's IRA 0.332 [0.303,
+# 0.369], TD3 0.300 [0.285, 0.390]; no scale-free strength tried (`gag_scale=grad` at mu
+# 0.01, 0.03, 0.1 on cheetah-run) was above no GAG. The paper's IRA:
+# --config.ira.mu_start=1 (mu_end then defaults to a tenth of it).
+PAPER_MU = (1.0, 0.1)
+IRA_MU = (0.0, 0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class AlgorithmSpec:
     """What an algorithm name means in terms of the orthogonal config switches."""
@@ -35,13 +46,17 @@ class AlgorithmSpec:
     # (ira/mbpo.py: SAC's learner with the dynamics model, its own trainer).
     learner: str = "td3"
     updates_per_step: int = 1  # the default of the top-level updates_per_step
+    # The anchor's strength where ira.mu_start and ira.mu_end are left at None: mu at the
+    # start and at the end of its decay (NNTD3's, and the algorithms that ignore it: the
+    # paper's; IRA's: IRA_MU).
+    mu: tuple[float, float] = PAPER_MU
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "td3": AlgorithmSpec(2, 2, 0.2, "none", False),
     "ddpg": AlgorithmSpec(1, 1, 0.0, "none", False),
-    "ira": AlgorithmSpec(2, 1, 0.2, "best_of_k", True),
-    "ira_ddpg": AlgorithmSpec(1, 1, 0.0, "best_of_k", True),
+    "ira": AlgorithmSpec(2, 1, 0.2, "best_of_k", True, mu=IRA_MU),
+    "ira_ddpg": AlgorithmSpec(1, 1, 0.0, "best_of_k", True, mu=IRA_MU),
     "nntd3": AlgorithmSpec(2, 2, 0.2, "nearest", True),
     "peer": AlgorithmSpec(2, 2, 0.2, "none", False, peer=True),
     # ALH (Quang & Lauw 2024) on TD3, as the authors' memTD3: d = 2, target smoothing.
@@ -178,6 +193,10 @@ def resolve(config: config_dict.ConfigDict) -> config_dict.ConfigDict:
         * config.updates_per_step,
         "ppo.anneal_steps": config.num_steps,
     }
+    # mu: the algorithm's; a start given alone decays to a tenth of it (the paper's 1 -> 0.1)
+    defaults["ira.mu_start"] = spec.mu[0]
+    defaults["ira.mu_end"] = (spec.mu[1] if config.ira.mu_start is None
+                              else config.ira.mu_start / 10)
     if spec.learner == "alh":  # the authors' default mini_batch_size (None elsewhere)
         defaults["alh.subset_size"] = config.agent.batch_size // 2
     for path, value in defaults.items():

@@ -23,6 +23,22 @@ def test_algorithm_defaults_resolve_and_explicit_values_win():
     assert configlib.resolve(c).agent.policy_delay == 2
 
 
+def test_gag_is_off_by_default_for_ira_and_a_mu_start_alone_decays_to_a_tenth():
+    def mu(algorithm, **ira):
+        c = base.get_config(algorithm=algorithm)
+        for key, value in ira.items():
+            c.ira[key] = value
+        r = configlib.resolve(c)
+        return r.ira.mu_start, r.ira.mu_end
+
+    assert mu("ira") == mu("ira_ddpg") == configlib.IRA_MU == (0.0, 0.0)  # issue 16's study
+    assert mu("nntd3") == configlib.PAPER_MU == (1.0, 0.1)  # NNTD3's anchor keeps its weight
+    assert mu("ira", mu_start=1.0) == (1.0, 0.1)  # the paper's IRA in one override
+    assert mu("ira", mu_start=1.5) == pytest.approx((1.5, 0.15))
+    assert mu("ira", mu_start=0.03, mu_end=0.0) == (0.03, 0.0)  # both given: both win
+    assert mu("ira", mu_end=0.2) == (0.0, 0.2)
+
+
 @pytest.mark.parametrize("path,value,match", [
     ("algorithm", "a2c", "set --config.algorithm to one of td3"),
     ("env.domain", "cheeta", "set --config.env.domain"),

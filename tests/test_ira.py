@@ -117,6 +117,18 @@ def reference_step(cfg, nets, opts, b, noise, buf, it):
                     tp.lerp_(p, 0.005)
 
 
+def test_default_ira_updates_its_actor_without_gag():
+    """IRA's default (configlib.IRA_MU): mu = 0, so the actor's loss is the Q term alone,
+    while the neighbours are still retrieved for RDE."""
+    cfg, agent, _ = make("ira", **{"ira.mu_start": None, "ira.mu_end": None})
+    assert (cfg.ira.mu_start, cfg.ira.mu_end) == (0.0, 0.0)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        m = agent.update(batch(g), want_metrics=True)
+        assert m["train/mu"].item() == 0.0 and m["train/gag_loss"].item() == 0.0
+        assert m["train/rde_loss"].item() != 0.0 and "ira/distance_mean" in m
+
+
 @pytest.mark.parametrize("algorithm,overrides", [
     ("ira", {}), ("ira", {"ira.representation": "none"}), ("nntd3", {}),
     ("ira_ddpg", {}), ("ira", {"ira.mu_decay_steps": 20}),
