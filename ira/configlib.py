@@ -24,7 +24,7 @@ class ConfigError(ValueError):
 # measured cost there: over cheetah-run, walker-walk and quadruped-run (3 seeds, 250k
 # frames) IRA without GAG has an IQM of 0.477 [0.432, 0.535], the paper's IRA 0.332 [0.303,
 # 0.369], TD3 0.300 [0.285, 0.390]; no scale-free strength tried (`gag_scale=grad` at mu
-# 0.01, 0.03, 0.1 on cheetah-run) was above no GAG. The paper's IRA:
+# 0.01 and 0.03 on cheetah-run; 0.1 in results/gag-scale/) was above no GAG. The paper's IRA:
 # --config.ira.mu_start=1 (mu_end then defaults to a tenth of it).
 PAPER_MU = (1.0, 0.1)
 IRA_MU = (0.0, 0.0)
