@@ -56,7 +56,7 @@ def cpu() -> str:
     except OSError:
         pass
     wanted = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    if "avx512f" in wanted:
+    if "avx512f" in wanted and "avx2" in wanted:  # AVX-512 implies AVX2: name the widest
         wanted.remove("avx2")
     return f"{model} ({' '.join(wanted)})" if wanted else model
 
