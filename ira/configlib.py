@@ -19,13 +19,10 @@ class ConfigError(ValueError):
     """A config value is invalid; the message names the field and what to do."""
 
 
-# IRA's GAG on DMC (results/gag-scale/, issue 16; WORKSPACE.md "GAG and the reward
-# scale"): off by default. At the paper's mu (PAPER_MU) it is the one part of IRA with a
-# measured cost there: over cheetah-run, walker-walk and quadruped-run (3 seeds, 250k
-# frames) IRA without GAG has an IQM of 0.477 [0.432, 0.535], the paper's IRA 0.332 [0.303,
-# 0.369], TD3 0.300 [0.285, 0.390]; no scale-free strength tried (`gag_scale=grad` at mu
-# 0.01 and 0.03 on cheetah-run; 0.1 in results/gag-scale/) was above no GAG. The paper's IRA:
-# --config.ira.mu_start=1 (mu_end then defaults to a tenth of it).
+# IRA's GAG is off by default on DMC: the GAG-scale study (issue 16) found the paper's GAG
+# to be IRA's one measured cost there and no scale-free strength above no GAG; the numbers
+# and the rule that chose this are in WORKSPACE.md ("IRA's default has GAG off") and
+# results/gag-scale/. The paper's IRA: --config.ira.mu_start=1 (mu_end then a tenth of it).
 PAPER_MU = (1.0, 0.1)
 IRA_MU = (0.0, 0.0)
 
