@@ -28,7 +28,7 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
@@ -45,6 +45,51 @@
 #define SAMPLE_GROUP 16           /* sample distances are computed 16 points at a time */
 
 enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
+
+/* Instruction sets: every 16-wide loop has three forms, AVX-512 (one register), AVX2 (two
+ * 8-float halves, for CPUs without AVX-512) and plain C, chosen by what -march=native
+ * defines. They run the same IEEE operations lane by lane, in the same order, so all three
+ * return the same bits (tests/test_retrieval.py builds each one and compares). */
+#if !defined(__AVX512F__) && defined(__AVX2__)
+typedef struct { __m256 h[2]; } v16;
+#define V16_OP(name, op)                                                                   \
+    static inline v16 name(v16 a, v16 b) {                                                 \
+        v16 r = {{op(a.h[0], b.h[0]), op(a.h[1], b.h[1])}};                                \
+        return r;                                                                          \
+    }
+V16_OP(v16_add, _mm256_add_ps)
+V16_OP(v16_sub, _mm256_sub_ps)
+V16_OP(v16_mul, _mm256_mul_ps)
+V16_OP(v16_max, _mm256_max_ps) /* (a, b): b where either is NaN, as _mm512_max_ps */
+V16_OP(v16_min, _mm256_min_ps)
+/* 16-bit masks, bit u for lane u, like AVX-512's __mmask16 */
+#define V16_CMP(name, pred)                                                                \
+    static inline unsigned name(v16 a, v16 b) {                                            \
+        return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(a.h[0], b.h[0], pred)) |          \
+               (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(a.h[1], b.h[1], pred)) << 8;     \
+    }
+V16_CMP(v16_lt, _CMP_LT_OQ)
+V16_CMP(v16_le, _CMP_LE_OQ)
+V16_CMP(v16_ge, _CMP_GE_OQ)
+V16_CMP(v16_eq, _CMP_EQ_OQ)
+static inline v16 v16_set1(float x) {
+    v16 r = {{_mm256_set1_ps(x), _mm256_set1_ps(x)}};
+    return r;
+}
+static inline v16 v16_load(const float *p) {
+    v16 r = {{_mm256_loadu_ps(p), _mm256_loadu_ps(p + 8)}};
+    return r;
+}
+static inline void v16_store(float *p, v16 a) {
+    _mm256_storeu_ps(p, a.h[0]);
+    _mm256_storeu_ps(p + 8, a.h[1]);
+}
+static inline v16 v16_abs(v16 a) {
+    const __m256 m = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    v16 r = {{_mm256_and_ps(a.h[0], m), _mm256_and_ps(a.h[1], m)}};
+    return r;
+}
+#endif
 
 enum { ST_CHUNKS, ST_TERMS, ST_CANDIDATES, ST_PUSHES, ST_TERM_BUILDS, ST_FALLBACKS,
        ST_REFILTERS, ST_N };
@@ -162,6 +207,14 @@ typedef struct {
 static inline uint64_t codes_above(const uint8_t *code, int i) {
 #if defined(__AVX512BW__)
     return _mm512_cmpgt_epu8_mask(_mm512_loadu_si512((const void *)code), _mm512_set1_epi8((char)i));
+#elif defined(__AVX2__)
+    /* unsigned bytes compare as signed ones after flipping their top bit */
+    const __m256i flip = _mm256_set1_epi8((char)0x80), vi = _mm256_set1_epi8((char)(i ^ 0x80));
+    __m256i c0 = _mm256_xor_si256(_mm256_loadu_si256((const __m256i *)code), flip);
+    __m256i c1 = _mm256_xor_si256(_mm256_loadu_si256((const __m256i *)(code + 32)), flip);
+    uint64_t lo = (uint32_t)_mm256_movemask_epi8(_mm256_cmpgt_epi8(c0, vi));
+    uint64_t hi = (uint32_t)_mm256_movemask_epi8(_mm256_cmpgt_epi8(c1, vi));
+    return lo | hi << 32;
 #else
     uint64_t w = 0;
     for (int u = 0; u < 64; u++) w |= (uint64_t)(code[u] > i) << u;
@@ -497,6 +550,32 @@ static inline blk_t blk_and(blk_t acc, const uint64_t *p, uint64_t neg) { /* acc
 static inline blk_t blk_or(blk_t a, blk_t b) { return _mm512_or_si512(a, b); }
 static inline int blk_any(blk_t a) { return _mm512_test_epi64_mask(a, a) != 0; }
 static inline void blk_store(uint64_t *w, blk_t a) { _mm512_storeu_si512((void *)w, a); }
+#elif defined(__AVX2__)
+typedef struct { __m256i h[2]; } blk_t;
+static inline blk_t blk_ones(void) {
+    blk_t a = {{_mm256_set1_epi64x(-1), _mm256_set1_epi64x(-1)}};
+    return a;
+}
+static inline blk_t blk_and(blk_t acc, const uint64_t *p, uint64_t neg) {
+    const __m256i g = _mm256_set1_epi64x((long long)neg);
+    acc.h[0] = _mm256_and_si256(acc.h[0], _mm256_xor_si256(_mm256_loadu_si256((const __m256i *)p), g));
+    acc.h[1] = _mm256_and_si256(acc.h[1],
+                                _mm256_xor_si256(_mm256_loadu_si256((const __m256i *)(p + 4)), g));
+    return acc;
+}
+static inline blk_t blk_or(blk_t a, blk_t b) {
+    a.h[0] = _mm256_or_si256(a.h[0], b.h[0]);
+    a.h[1] = _mm256_or_si256(a.h[1], b.h[1]);
+    return a;
+}
+static inline int blk_any(blk_t a) {
+    __m256i o = _mm256_or_si256(a.h[0], a.h[1]);
+    return !_mm256_testz_si256(o, o);
+}
+static inline void blk_store(uint64_t *w, blk_t a) {
+    _mm256_storeu_si256((__m256i *)w, a.h[0]);
+    _mm256_storeu_si256((__m256i *)(w + 4), a.h[1]);
+}
 #else
 typedef struct { uint64_t w[BLOCK_WORDS]; } blk_t;
 static inline blk_t blk_ones(void) {
@@ -633,6 +712,15 @@ static inline int dense_group(const float *q, const float *col, int d, int metri
         if ((j & 3) == 3 && !_mm512_cmp_ps_mask(a, vb, _CMP_LT_OQ)) return 0;
     }
     _mm512_storeu_ps(acc, a);
+#elif defined(__AVX2__)
+    const v16 vb = v16_set1(bound);
+    v16 a = v16_set1(0.0f);
+    for (int j = 0; j < d; j++) {
+        v16 e = v16_sub(v16_set1(q[j]), v16_load(col + (size_t)j * CHUNK));
+        a = v16_add(a, metric == METRIC_L1 ? v16_abs(e) : v16_mul(e, e));
+        if ((j & 3) == 3 && !v16_lt(a, vb)) return 0;
+    }
+    v16_store(acc, a);
 #else
     for (int u = 0; u < 16; u++) acc[u] = 0.0f;
     for (int j = 0; j < d; j++) {
@@ -738,6 +826,18 @@ static inline unsigned sample_group(const float *q, const float *col, int64_t m,
     }
     _mm512_storeu_ps(acc, a);
     mask = _mm512_cmp_ps_mask(a, _mm512_set1_ps(thr), _CMP_LT_OQ);
+#elif defined(__AVX2__)
+    const v16 vlim = v16_set1(lim);
+    v16 a = v16_set1(0.0f);
+    for (int j = 0; j < d; j++) {
+        v16 e = v16_sub(v16_set1(q[j]), v16_load(col + (size_t)j * m));
+        if (metric == METRIC_LINF) a = v16_max(a, v16_abs(e));
+        else if (metric == METRIC_L1) a = v16_add(a, v16_abs(e));
+        else a = v16_add(a, v16_mul(e, e));
+        if ((j & 3) == 3 && !v16_lt(a, vlim)) return 0;
+    }
+    v16_store(acc, a);
+    mask = v16_lt(a, v16_set1(thr));
 #else
     for (int u = 0; u < SAMPLE_GROUP; u++) acc[u] = 0.0f;
     for (int j = 0; j < d; j++) {
@@ -908,7 +1008,7 @@ int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const floa
  * points: a k-d partition (median splits on the dimension of largest spread, at multiples
  * of SP while a range holds more, then of BL) makes each block and superblock a tight box.
  * Boxes are stored as [lo, hi] per dimension, structure of arrays, so that one AVX-512
- * vector tests 16 boxes. Points written since that snapshot go to a tail, time-ordered,
+ * vector (two AVX2 ones) tests 16 boxes. Points written since that snapshot go to a tail, time-ordered,
  * in blocks and superblocks of their own whose boxes grow as points arrive; an overwritten
  * slot's old entry is switched off in its block's lane mask (boxes never shrink, so they
  * stay supersets). The snapshot is rebuilt when the tail is full (the caller decides).
@@ -1171,6 +1271,20 @@ static inline __m512 kb_gap16(const float *q, const float *lo, const float *hi, 
     }
     return a;
 }
+#elif defined(__AVX2__)
+static inline v16 kb_gap16(const float *q, const float *lo, const float *hi, size_t stride,
+                           int d, int metric) {
+    v16 a = v16_set1(0.0f), z = v16_set1(0.0f);
+    for (int j = 0; j < d; j++) {
+        v16 vq = v16_set1(q[j]);
+        v16 g = v16_max(v16_sub(v16_load(lo + j * stride), vq), v16_sub(vq, v16_load(hi + j * stride)));
+        g = v16_max(g, z);
+        if (metric == METRIC_LINF) a = v16_max(a, g);
+        else if (metric == METRIC_L1) a = v16_add(a, g);
+        else a = v16_add(a, v16_mul(g, g));
+    }
+    return a;
+}
 #endif
 
 /* Scalar bound for one box (the same operations). */
@@ -1206,6 +1320,16 @@ static inline void kb_block(const kbox *b, int64_t blk, const float *q, int metr
     }
     live &= _mm512_cmp_ps_mask(a, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ);
     _mm512_storeu_ps(dist, a);
+#elif defined(__AVX2__)
+    v16 a = v16_set1(0.0f);
+    for (int j = 0; j < d; j++) {
+        v16 e = v16_sub(v16_set1(q[j]), v16_load(p + j * BL));
+        if (metric == METRIC_LINF) a = v16_max(a, v16_abs(e));
+        else if (metric == METRIC_L1) a = v16_add(a, v16_abs(e));
+        else a = v16_add(a, v16_mul(e, e));
+    }
+    live &= v16_le(a, v16_set1(kb_kth(t)));
+    v16_store(dist, a);
 #else
     for (int u = 0; u < BL; u++) {
         float s = 0.0f;
@@ -1248,6 +1372,15 @@ static inline void kb_super(const kbox *b, int64_t s, const float *q, int metric
     cand = _mm512_cmp_ps_mask(v, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ) &
            _mm512_test_epi32_mask(live, live);
     _mm512_storeu_ps(lb, v);
+#elif defined(__AVX2__)
+    v16 v = kb_gap16(q, lo, hi, SB, d, metric);
+    const __m256i zero = _mm256_setzero_si256();
+    unsigned dead = (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                        _mm256_loadu_si256((const __m256i *)valid), zero))) |
+                    (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                        _mm256_loadu_si256((const __m256i *)(valid + 8)), zero))) << 8;
+    cand = v16_le(v, v16_set1(kb_kth(t))) & ~dead;
+    v16_store(lb, v);
 #else
     float kth = kb_kth(t);
     for (int u = 0; u < SB; u++) {
@@ -1301,6 +1434,9 @@ static void kb_task(void *arg, int64_t task) {
 #if defined(__AVX512F__)
             _mm512_storeu_ps(lb + s, kb_gap16(q, b->slo + s, b->shi + s, (size_t)b->nsup_max, d,
                                               x->metric));
+#elif defined(__AVX2__)
+            v16_store(lb + s, kb_gap16(q, b->slo + s, b->shi + s, (size_t)b->nsup_max, d,
+                                       x->metric));
 #else
             for (int u = 0; u < 16; u++)
                 lb[s + u] = kb_gap1(q, b->slo + s + u, b->shi + s + u, (size_t)b->nsup_max, d,
@@ -1316,6 +1452,16 @@ static void kb_task(void *arg, int64_t task) {
         float m = _mm512_reduce_min_ps(vm);
         for (int64_t s = 0; s < nvec; s += 16) {
             __mmask16 hit = _mm512_cmp_ps_mask(_mm512_loadu_ps(lb + s), _mm512_set1_ps(m), _CMP_EQ_OQ);
+            if (hit) { best = s + __builtin_ctz(hit); break; }
+        }
+#elif defined(__AVX2__)
+        v16 vm = v16_set1(INFINITY);
+        for (int64_t s = 0; s < nvec; s += 16) vm = v16_min(vm, v16_load(lb + s));
+        float mv[16], m = INFINITY;
+        v16_store(mv, vm);
+        for (int u = 0; u < 16; u++) m = mv[u] < m ? mv[u] : m;
+        for (int64_t s = 0; s < nvec; s += 16) {
+            unsigned hit = v16_eq(v16_load(lb + s), v16_set1(m));
             if (hit) { best = s + __builtin_ctz(hit); break; }
         }
 #else
@@ -1337,6 +1483,16 @@ static void kb_task(void *arg, int64_t task) {
             vmin = _mm512_mask_min_ps(vmin, keep, vmin, v);
         }
         lbmin = _mm512_reduce_min_ps(vmin);
+#elif defined(__AVX2__)
+        for (int64_t s = 0; s < nvec; s += 16) { /* padding boxes are empty: bound inf */
+            v16 v = v16_load(lb + s);
+            unsigned keep = v16_ge(v, v16_set1(0.0f)) & v16_le(v, v16_set1(lim));
+            for (; keep; keep &= keep - 1) {
+                int32_t u = (int32_t)s + __builtin_ctz(keep);
+                next[nc++] = u;
+                lbmin = lb[u] < lbmin ? lb[u] : lbmin;
+            }
+        }
 #else
         for (int64_t s = 0; s < nsup; s++) {
             float v = lb[s];

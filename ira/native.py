@@ -22,6 +22,7 @@ import platform
 import subprocess
 import tempfile
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 BASE_FLAGS = ("-O3", "-g", "-std=gnu11", "-ffp-contract=off", "-fno-math-errno")
@@ -117,20 +118,27 @@ def _compile(source: Path, flags: list[str], out: Path, what: str, instead: str)
                                f"{proc.stderr.strip()}\nfix the compiler setup or set {instead}")
 
 
-def load(source: Path, prefix: str, abi: int, what: str, instead: str) -> ctypes.CDLL:
+def load(source: Path, prefix: str, abi: int, what: str, instead: str,
+         arch: Sequence[str] | None = None) -> ctypes.CDLL:
     """Compiles `source` (once per source/flags/CPU, cached on disk) and loads it.
 
     `prefix` names the cached file and the ABI function; `what` names the kernel in errors;
     `instead` is the setting that does without it (e.g. "--config.agent.backend=torch").
+    `arch` fixes the instruction-set flags (e.g. ("-mavx2",), or () for the portable build),
+    for tests and benchmarks that compare a kernel's code paths; None (what the package
+    uses) tries -march=native, then the portable build.
     Raises CompilerNotFound if gcc is needed and missing, NativeBuildError otherwise.
     """
+    name = prefix if arch is None else f"{prefix}[{' '.join(arch)}]"
+    flag_sets = ([*BASE_FLAGS, "-march=native"], list(BASE_FLAGS)) if arch is None \
+        else ([*BASE_FLAGS, *arch],)
     with _lock:
-        if prefix in _loaded:
-            return _loaded[prefix]
+        if name in _loaded:
+            return _loaded[name]
         text = source.read_bytes()
         cache = cache_dir()
         last_error: Exception | None = None
-        for flags in ([*BASE_FLAGS, "-march=native"], list(BASE_FLAGS)):
+        for flags in flag_sets:
             key = hashlib.sha256(b"\0".join(
                 [text, " ".join(flags).encode(), _cpu_signature().encode()])).hexdigest()[:20]
             target = cache / f"{prefix}-{key}.so"
@@ -158,7 +166,7 @@ def load(source: Path, prefix: str, abi: int, what: str, instead: str) -> ctypes
             if getattr(lib, f"{prefix}_abi_version")() != abi:
                 last_error = NativeBuildError(f"{target} has the wrong ABI version; delete it")
                 continue
-            _loaded[prefix] = lib
+            _loaded[name] = lib
             return lib
         assert last_error is not None
         raise last_error

@@ -31,44 +31,44 @@ Two indexes answer the same searches exactly; KNNIndex picks by the action dimen
 --engines bitmap,boxes`; either can be forced with `engine=`).
 
 Boxes (d <= 12). The buffer's actions are copied in a k-d order (median splits on the
-dimension of largest spread, by (coordinate, slot) so that equal actions are split by
-slot) into blocks of 16 points, 16 blocks forming a superblock, each with its bounding box
-and smallest slot; coordinates and boxes are stored by dimension so that one AVX-512
-instruction treats 16 points or 16 boxes. A search computes, for each query, a lower bound
-on its distance to every superblock box, checks the nearest superblock, and then, nearer
-half first, every superblock and inside it every block whose bound does not exceed the
-current k-th distance (or equals it while the box's smallest slot is below the k-th's
-slot), and the exact distances of all 16 points of such a block at once. The list is kept
-in (distance, slot) order, which is the tie rule. Why the bound is safe: for a box [lo_j,
-hi_j] the gap g_j = max(fl(lo_j - q_j), fl(q_j - hi_j), 0) is at most |fl(q_j - a_j)| for
-every a_j in it (fl(q - a) is monotone in a), and the bound combines the g_j with the same
-operations as the distance (max, or the sequential sum of g_j or of fl(g_j g_j)), which are
-monotone in each term; so no point in a box is closer than its bound, and a skipped box
-holds nothing that could enter the list. Upkeep: inserts since the snapshot go to a tail of
-up to 4096 points (a quarter of the buffer while it is small) in blocks of their own, in
-time order, whose boxes grow with each point; the old entry of an overwritten slot is
-switched off in its block's lane mask (boxes never shrink, so they stay supersets). A full
-tail triggers a new snapshot (0.06-0.3 s at n = 2e5 depending on d and the data, i.e.
-15-70 us per insert amortised). Trained policies' actions sit in tight clusters, which
-boxes fit well: on the study's runs the box engine checks ~800 points per query and
-searches 5x faster than the bitmaps (bench/real_data.py).
+dimension of largest spread, by (coordinate, slot) so that equal actions are split by slot)
+into blocks of 16 points, 16 blocks forming a superblock, each with its bounding box and
+smallest slot; coordinates and boxes are stored by dimension so that one AVX-512
+instruction (two AVX2 ones on CPUs without AVX-512) treats 16 points or 16 boxes. A search
+computes, for each query, a lower bound on its distance to every superblock box, checks the
+nearest superblock, and then, nearer half first, every superblock and inside it every block
+whose bound does not exceed the current k-th distance (or equals it while the box's
+smallest slot is below the k-th's slot), and the exact distances of all 16 points of such a
+block at once. The list is kept in (distance, slot) order, which is the tie rule. Why the
+bound is safe: for a box [lo_j, hi_j] the gap g_j = max(fl(lo_j - q_j), fl(q_j - hi_j), 0)
+is at most |fl(q_j - a_j)| for every a_j in it (fl(q - a) is monotone in a), and the bound
+combines the g_j with the same operations as the distance (max, or the sequential sum of
+g_j or of fl(g_j g_j)), which are monotone in each term; so no point in a box is closer
+than its bound, and a skipped box holds nothing that could enter the list. Upkeep: inserts
+since the snapshot go to a tail of up to 4096 points (a quarter of the buffer while it is
+small) in blocks of their own, in time order, whose boxes grow with each point; the old
+entry of an overwritten slot is switched off in its block's lane mask (boxes never shrink,
+so they stay supersets). A full tail triggers a new snapshot (0.06-0.3 s at n = 2e5
+depending on d and the data, i.e. 15-70 us per insert amortised). Trained policies' actions
+sit in tight clusters, which boxes fit well: on the study's runs the box engine checks ~800
+points per query and searches 5x faster than the bitmaps (bench/real_data.py).
 
 Bitmaps (d > 12). Index: per dimension j up to `nbmax` sorted boundaries beta_j0 < beta_j1
 < ... (quantiles of a sample of the buffer; a value holding a large share of the points,
 like actions clipped to exactly +-1, gets a bin of its own) and for every boundary a
 bitmap over slots, G[j][i] = {s : data[s, j] >= beta_ji}, stored by chunks of 4096 slots.
 
-Filter: a point at distance < t from q has |e_j| < t in every dimension (the max, or a sum of
-non-negative terms, is never below one of its terms, also after rounding; for L2 a margin of
-2^-20 covers the square root). Since fl(q - a) is monotone in a, the floats a_j with
-|fl(q_j - a_j)| < t form an interval [lo_j, hi_j], computed exactly. "a_j >= lo_j" implies
-membership of one bitmap, "a_j <= hi_j" non-membership of another; ANDing these (most
-selective first, 512 slots per AVX-512 instruction, a chunk at a time) leaves a superset of
-the points that could still enter the k nearest. Each survivor gets its exact distance as
-defined above, with an early exit once a partial max/sum reaches the current k-th (partial
-results only grow). Exact intervals (not a rounding margin) matter for ties: with half the
-actions of a saturated policy at exactly +-1, the points tied with the k-th must be filtered
-out, not checked one by one.
+Filter: a point at distance < t from q has |e_j| < t in every dimension (the max, or a sum
+of non-negative terms, is never below one of its terms, also after rounding; for L2 a
+margin of 2^-20 covers the square root). Since fl(q - a) is monotone in a, the floats a_j
+with |fl(q_j - a_j)| < t form an interval [lo_j, hi_j], computed exactly. "a_j >= lo_j"
+implies membership of one bitmap, "a_j <= hi_j" non-membership of another; ANDing these
+(most selective first, 512 slots per AVX-512 instruction or 256 per AVX2 one, a chunk at a
+time) leaves a superset of the points that could still enter the k nearest. Each survivor
+gets its exact distance as defined above, with an early exit once a partial max/sum reaches
+the current k-th (partial results only grow). Exact intervals (not a rounding margin)
+matter for ties: with half the actions of a saturated policy at exactly +-1, the points
+tied with the k-th must be filtered out, not checked one by one.
 
 Search: t starts as the k-th smallest exact distance from q to a strided sample of the buffer
 (an upper bound on the true k-th distance, since the sample is part of the buffer; points with
@@ -83,7 +83,7 @@ cache; blocks run on torch.get_num_threads() threads.
 
 L1 and L2 use the same filter, which is much weaker for them (the L1 ball of radius t is far
 smaller than the box |e_j| < t), so their survivors are often many: those are checked 16 at
-a time with AVX-512 from a by-dimension copy of the buffer that the index keeps for these
+a time with AVX-512 (or AVX2) from a by-dimension copy of the buffer that the index keeps for these
 metrics. They are exact but, at high d, an order of magnitude slower than L-inf.
 
 Why the bitmaps are fast: L-inf is a conjunction over dimensions, and explored actions are often
@@ -138,6 +138,7 @@ import ctypes
 import dataclasses
 import sys
 import weakref
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal, NoReturn
 
@@ -274,10 +275,14 @@ def brute_force_knn(data: torch.Tensor, queries: torch.Tensor, k: int,
 # --------------------------------------------------------------------------- native build
 
 
-def load_native() -> ctypes.CDLL:
-    """Compiles (once, cached on disk; see ira/native.py) and loads the k-NN kernel."""
+def load_native(arch: Sequence[str] | None = None) -> ctypes.CDLL:
+    """Compiles (once, cached on disk; see ira/native.py) and loads the k-NN kernel.
+
+    `arch`: instruction-set flags for one of the kernel's code paths (("-mavx2",): AVX2,
+    (): plain C), for tests and benchmarks; None builds for this CPU (-march=native).
+    """
     lib = native.load(_SOURCE, "knn", _ABI, "native k-NN kernel",
-                      "--config.ira.retrieval_backend=scipy")
+                      "--config.ira.retrieval_backend=scipy", arch)
     _declare(lib)
     return lib
 

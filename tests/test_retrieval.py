@@ -262,6 +262,58 @@ def test_box_engine_follows_a_rolling_buffer_through_snapshots(metric):
     assert snapshots > 0 and index._lib.kbox_tail(index._box) == index._tail
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return set(line.partition(":")[2].split())
+
+
+# ira/_knn.c's three forms of its 16-wide loops: the flags that select each, the CPU
+# features it needs to run
+ISA_PATHS = {"plain C": ((), set()), "AVX2": (("-mavx2",), {"avx2"}),
+             "AVX-512": (("-mavx512f", "-mavx512bw"), {"avx512f", "avx512bw"})}
+
+
+@pytest.mark.parametrize("path", list(ISA_PATHS))
+def test_every_instruction_set_path_gives_the_same_bits_and_does_the_same_work(path,
+                                                                                monkeypatch):
+    """Each form of the kernel (a build with only these ISA flags) finds exactly brute
+    force's neighbours and counts the same work (search_stats) as the build for this CPU:
+    the forms differ in vector width only, never in which boxes, chunks or points they
+    visit. Covers both engines, all metrics, the box engine's tail and the bitmaps' dense
+    (16 at a time) checks. A CPU without the feature skips that form; the portable one
+    always runs."""
+    flags, needs = ISA_PATHS[path]
+    if not needs <= _cpu_flags():
+        pytest.skip(f"this CPU lacks {', '.join(sorted(needs - _cpu_flags()))}")
+    libs = {"this CPU's": retrieval.load_native(), path: retrieval.load_native(flags)}
+    cases = [("boxes", "saturated", 6, "linf"), ("boxes", "clustered", 3, "l2"),
+             ("boxes", "grid", 12, "l1"), ("bitmap", "saturated", 21, "linf"),
+             ("bitmap", "corners", 13, "l1"), ("bitmap", "uniform", 17, "l2")]
+    for engine, kind, d, metric in cases:
+        out = {}
+        for name, lib in libs.items():
+            monkeypatch.setattr(retrieval, "load_native", lambda lib=lib: lib)
+            gen = torch.Generator().manual_seed(d)
+            buf = ActionBuffer(30_000, d)
+            buf.add(make_actions(kind, 30_000, d, gen))
+            index = KNNIndex(buf, metric=metric, engine=engine)
+            index.search_stats(reset=True)
+            buf.add(make_actions(kind, 1500, d, gen))  # the boxes' tail; bitmap updates
+            outside = torch.rand(8, d, generator=gen) * 3 - 1.5
+            q = torch.cat([make_actions(kind, 40, d, gen), outside])
+            res = index.search(q, 10)
+            assert_identical(res, reference(buf.actions, q, 10, metric))
+            out[name] = res, index.search_stats()
+        (a, work_a), (b, work_b) = out.values()
+        assert torch.equal(a.distances, b.distances) and torch.equal(a.slots, b.slots)
+        assert work_a == work_b, (engine, kind, d, metric)
+        assert work_a["candidates"] > 0
+
+
 def test_box_engine_prunes():
     """On clustered data a query checks a small share of the buffer (boxes do their job)."""
     buf = filled_buffer("clustered", 100_000, 6, seed=8)
