@@ -26,7 +26,8 @@ from ira import retrieval, runinfo  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
 
 FORMS = {"plain C": ((), set()), "AVX2": (("-mavx2",), {"avx2"}),
-         "AVX-512": (("-mavx512f", "-mavx512bw"), {"avx512f", "avx512bw"})}
+         "AVX-512": (("-mavx512f", "-mavx512bw", "-mavx512dq"),
+                     {"avx512f", "avx512bw", "avx512dq"})}
 
 
 def saturated(m: int, d: int, gen: torch.Generator) -> torch.Tensor:

@@ -274,7 +274,8 @@ def _cpu_flags() -> set[str]:
 # ira/_knn.c's three forms of its 16-wide loops: the flags that select each, the CPU
 # features it needs to run
 ISA_PATHS = {"plain C": ((), set()), "AVX2": (("-mavx2",), {"avx2"}),
-             "AVX-512": (("-mavx512f", "-mavx512bw"), {"avx512f", "avx512bw"})}
+             "AVX-512": (("-mavx512f", "-mavx512bw", "-mavx512dq"),
+                         {"avx512f", "avx512bw", "avx512dq"})}
 
 
 @pytest.mark.parametrize("path", list(ISA_PATHS))
