@@ -27,10 +27,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ira import retrieval, runinfo  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
-
-FORMS = {"plain C": ((), set()), "AVX2": (("-mavx2",), {"avx2"}),
-         "AVX-512": (("-mavx512f", "-mavx512bw", "-mavx512dq"),
-                     {"avx512f", "avx512bw", "avx512dq"})}
+from ira.native_update import cpu_flags  # noqa: E402
 
 
 def saturated(m: int, d: int, gen: torch.Generator) -> torch.Tensor:
@@ -64,8 +61,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=20, help="updates per timed round")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    flags = set(Path("/proc/cpuinfo").read_text().split("flags")[1].split("\n")[0].split())
-    forms = {name: f for name, (f, need) in FORMS.items() if need <= flags}
+    flags = cpu_flags()
+    forms = {name: f for name, (f, need) in retrieval.ISA_FORMS.items() if need <= flags}
     print(f"cpu: {runinfo.cpu()}; torch threads 1; load {os.getloadavg()[0]:.2f}")
     for engine, d in (("boxes", 6), ("bitmap", 21)):
         gen = torch.Generator().manual_seed(d)

@@ -1008,8 +1008,8 @@ int64_t knn_search(const knn_index *ix, const float *data, int64_t n, const floa
  * points: a k-d partition (median splits on the dimension of largest spread, at multiples
  * of SP while a range holds more, then of BL) makes each block and superblock a tight box.
  * Boxes are stored as [lo, hi] per dimension, structure of arrays, so that one AVX-512
- * vector (two AVX2 ones) tests 16 boxes. Points written since that snapshot go to a tail, time-ordered,
- * in blocks and superblocks of their own whose boxes grow as points arrive; an overwritten
+ * vector (two AVX2 ones) tests 16 boxes. Points written since that snapshot go to a tail,
+ * time-ordered, in blocks and superblocks of their own whose boxes grow as points arrive; an overwritten
  * slot's old entry is switched off in its block's lane mask (boxes never shrink, so they
  * stay supersets). The snapshot is rebuilt when the tail is full (the caller decides).
  *

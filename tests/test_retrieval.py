@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from ira import native, retrieval
 from ira.buffers import ActionBuffer
+from ira.native_update import cpu_flags
 from ira.retrieval import KNNIndex, KNNResult, brute_force_knn
 
 REPO = Path(__file__).resolve().parents[1]
@@ -262,23 +263,7 @@ def test_box_engine_follows_a_rolling_buffer_through_snapshots(metric):
     assert snapshots > 0 and index._lib.kbox_tail(index._box) == index._tail
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
-    return set(line.partition(":")[2].split())
-
-
-# ira/_knn.c's three forms of its 16-wide loops: the flags that select each, the CPU
-# features it needs to run
-ISA_PATHS = {"plain C": ((), set()), "AVX2": (("-mavx2",), {"avx2"}),
-             "AVX-512": (("-mavx512f", "-mavx512bw", "-mavx512dq"),
-                         {"avx512f", "avx512bw", "avx512dq"})}
-
-
-@pytest.mark.parametrize("path", list(ISA_PATHS))
+@pytest.mark.parametrize("path", list(retrieval.ISA_FORMS))
 def test_every_instruction_set_path_gives_the_same_bits_and_does_the_same_work(path,
                                                                                 monkeypatch):
     """Each form of the kernel (a build with only these ISA flags) finds exactly brute
@@ -287,9 +272,9 @@ def test_every_instruction_set_path_gives_the_same_bits_and_does_the_same_work(p
     visit. Covers both engines, all metrics, the box engine's tail and the bitmaps' dense
     (16 at a time) checks. A CPU without the feature skips that form; the portable one
     always runs."""
-    flags, needs = ISA_PATHS[path]
-    if not needs <= _cpu_flags():
-        pytest.skip(f"this CPU lacks {', '.join(sorted(needs - _cpu_flags()))}")
+    flags, needs = retrieval.ISA_FORMS[path]
+    if not needs <= cpu_flags():
+        pytest.skip(f"this CPU lacks {', '.join(sorted(needs - cpu_flags()))}")
     libs = {"this CPU's": retrieval.load_native(), path: retrieval.load_native(flags)}
     cases = [("boxes", "saturated", 6, "linf"), ("boxes", "clustered", 3, "l2"),
              ("boxes", "grid", 12, "l1"), ("bitmap", "saturated", 21, "linf"),
