@@ -66,6 +66,13 @@ def get_config(domain: str = "cheetah", task: str = "run",
     # learn the same over whole runs (results/bf16-250k/), hence not the default. Refused on
     # a CPU without bf16 matrix instructions. The torch backend is fp32 only.
     c.agent.precision = "fp32"
+    # bf16 only: the parts of the update kept in fp32, names of ira/native_update.py's PARTS
+    # joined by "+" (target, rank, critic_fwd, critic_bwd, q1, q1_bwd, actor_bwd, policy).
+    # The default keeps the actor step's forward path, where dQ1/da is taken (bench/README.md).
+    c.agent.bf16_fp32_parts = "policy+q1"
+    # bf16 only: also run on a CPU without bf16 matrix instructions, through MKL's generic
+    # code: the same rounding, at about the fp32 speed; for studies of bf16's numerics.
+    c.agent.bf16_emulate = False
 
     # IRA (also used by nntd3 for its anchor). Ignored by td3, ddpg and peer.
     c.ira = config_dict.ConfigDict()

@@ -67,16 +67,17 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "mbpo": AlgorithmSpec(2, 1, 0.0, "none", False, learner="mbpo", updates_per_step=20),
 }
 
-# Fields a resumed run may change (the budget and what is logged, which does not change
-# the learning); everything else must match the checkpoint.
-BUDGET_KEYS = ("num_steps", "checkpoint_minutes")
+# Fields a resumed run may change (the budget, what is logged, and whether bf16 may run
+# without bf16 instructions: none changes the learning); everything else must match the
+# checkpoint.
+BUDGET_KEYS = ("num_steps", "checkpoint_minutes", "agent.bf16_emulate")
 BUDGET_PREFIXES = ("logging.",)
 
 # Fields added after runs were started, with the value that reproduces the code before
 # them: a checkpointed config without one of them reads as having that value.
 ADDED_KEYS: dict[str, Any] = {
     "agent.backend": "torch", "checkpoint_minutes": 10.0, "ira.gag_scale": "none",
-    "agent.precision": "fp32",
+    "agent.precision": "fp32", "agent.bf16_fp32_parts": "policy+q1", "agent.bf16_emulate": False,
     # The alh.* group (no earlier run used it: its defaults).
     "alh.variant": "g", "alh.hypothesis_dim": 64, "alh.hidden": [256, 256], "alh.lr": 3e-4,
     "alh.train_every": 10, "alh.subset_size": None, "alh.noise": 0.2, "alh.eps": 0.03,
@@ -285,6 +286,9 @@ def validate(config: config_dict.ConfigDict) -> None:
                           f"not {config.algorithm}'s: set --config.agent.precision=fp32")
     if config.agent.precision == "bf16":
         _check_bf16(config)
+    elif config.agent.bf16_fp32_parts != "policy+q1":
+        raise ConfigError("agent.bf16_fp32_parts applies to agent.precision=bf16 only: add "
+                          "--config.agent.precision=bf16, or leave it out")
     if spec.learner != "ppo" and config.start_steps >= config.num_steps:
         raise ConfigError(f"start_steps ({config.start_steps}) must be below num_steps "
                           f"({config.num_steps}), or nothing is learnt: lower --config.start_steps")
@@ -297,7 +301,11 @@ def _check_bf16(config: config_dict.ConfigDict) -> None:
                           "--config.agent.backend=native, or set --config.agent.precision=fp32")
     from ira import native_update
 
-    why = native_update.bf16_unsupported()
+    try:
+        native_update.parse_parts(config.agent.bf16_fp32_parts)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    why = native_update.bf16_unsupported(config.agent.bf16_emulate)
     if why is not None:
         raise ConfigError(why)
 

@@ -23,7 +23,9 @@ evidence that it learns the same). The kernel keeps bf16 shadows of the four par
 vectors current as it writes them; when the parameters were changed from outside (a
 checkpoint load: any in-place torch write bumps the tensors' version counters) they are
 rebuilt before the next call. A CPU without bf16 matrix instructions is refused
-(`bf16_unsupported`).
+(`bf16_unsupported`) unless `emulate=True` (`agent.bf16_emulate`): then MKL's bf16 GEMM runs
+its generic code, which rounds the inputs to bf16 and accumulates in fp32 as the hardware
+does, at about the fp32 speed: bf16's numerics on any CPU, for studies and tests.
 
 SAC (`SACAgent`, ira/sac.py) runs through `update_sac` (the kernel's `upd_sac_update`): the
 Gaussian draws come from the agent's generator, the temperature step is done in the kernel
@@ -64,6 +66,17 @@ M_COUNT = 13
 PARTS = {"target": 1, "rank": 2, "critic_fwd": 4, "critic_bwd": 8, "q1": 16, "q1_bwd": 128,
          "actor_bwd": 32, "policy": 64}
 DEFAULT_FP32_PARTS = ("policy", "q1")
+
+
+def parse_parts(text: str) -> tuple[str, ...]:
+    """`agent.bf16_fp32_parts`, names from PARTS joined by "+" ("" for none), as a tuple;
+    ValueError, naming the choices, for an unknown or repeated name."""
+    names = tuple(n.strip() for n in text.split("+")) if text.strip() else ()
+    bad = [n for n in names if n not in PARTS]
+    if bad or len(set(names)) != len(names):
+        raise ValueError(f"agent.bf16_fp32_parts={text!r}: each of its '+'-joined names must "
+                         f"be one of {', '.join(PARTS)}, once (e.g. 'policy+q1', the default)")
+    return names
 
 _P = ctypes.POINTER(ctypes.c_float)
 _ARR = _P * _MAXL
@@ -156,12 +169,14 @@ def cpu_flags() -> set[str]:
     return set()
 
 
-def bf16_unsupported() -> str | None:
-    """Why `agent.precision = "bf16"` cannot run here (one line), or None if it can."""
-    if not cpu_flags() & set(BF16_FLAGS):
+def bf16_unsupported(emulate: bool = False) -> str | None:
+    """Why `agent.precision = "bf16"` cannot run here (one line), or None if it can;
+    emulate: without bf16 instructions too (MKL's generic code, ~fp32 speed)."""
+    if not emulate and not cpu_flags() & set(BF16_FLAGS):
         return ("agent.precision=bf16 needs a CPU with bf16 matrix instructions, and this one "
                 f"has neither {' nor '.join(BF16_FLAGS)} (/proc/cpuinfo): set "
-                "--config.agent.precision=fp32")
+                "--config.agent.precision=fp32 (or, to study bf16's numerics at fp32 speed, "
+                "--config.agent.bf16_emulate=True)")
     if _torch_symbol("cblas_gemm_bf16bf16f32") is None:
         return (f"agent.precision=bf16 needs MKL's cblas_gemm_bf16bf16f32, which this PyTorch "
                 f"build ({torch.__version__}) does not export from {_LIB_DIR}: set "
@@ -221,18 +236,19 @@ class NativeUpdate:
 
     def __init__(self, agent, precision: str = "fp32",
                  fp32_parts: tuple[str, ...] = DEFAULT_FP32_PARTS, rank_delta: bool = True,
-                 amx: bool | None = None):
+                 amx: bool | None = None, emulate: bool = False):
         """precision: fp32 | bf16; fp32_parts (bf16): parts kept in fp32 (PARTS);
         rank_delta=False (bf16, for measurements only) ranks without the delta split;
         amx (bf16): the products on the kernel's AMX code (True), in MKL (False), or the
-        former where amx_available() (None)."""
+        former where amx_available() (None); emulate (bf16): run on a CPU without bf16
+        instructions too (bf16_unsupported)."""
         why = unsupported(agent)
         if why is not None:
             raise ValueError(f"agent.backend='native' cannot run this agent: {why}; set "
                              "--config.agent.backend=torch")
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
-        if precision == "bf16" and (why := bf16_unsupported()) is not None:
+        if precision == "bf16" and (why := bf16_unsupported(emulate)) is not None:
             raise native.NativeBuildError(why)
         self.agent = agent
         self.precision = precision
@@ -296,7 +312,11 @@ class NativeUpdate:
                 raise native.NativeBuildError("amx=True, but this CPU or kernel build has no "
                                               "AMX (amx_bf16 in /proc/cpuinfo, -march=native)")
             net.amx = int(can if amx is None else amx)
-            net.fp32_parts = sum(PARTS[p] for p in fp32_parts)
+            if unknown := set(fp32_parts) - set(PARTS):
+                raise ValueError(f"fp32_parts: unknown {sorted(unknown)}; choose from "
+                                 f"{list(PARTS)}")
+            net.fp32_parts = sum(PARTS[p] for p in set(fp32_parts))
+            self.fp32_parts = tuple(fp32_parts)
             net.rank_plain = int(not rank_delta)
             # the bf16 shadows of the four parameter vectors, same layout (SAC: the
             # target actor's is the actor's)

@@ -57,8 +57,11 @@ from ira.retrieval import KNNIndex
 
 from .helpers import flag_overrides, run_binary
 
-pytestmark = pytest.mark.skipif(nu.bf16_unsupported() is not None,
-                                reason=str(nu.bf16_unsupported()))
+# Every test but the refusals runs with agent.bf16_emulate=True: on a CPU with bf16
+# instructions they are used either way; on one without, MKL's generic code gives the same
+# rounding (test_emulated_bf16_is_mkls_bf16_path), so the numerics are checked on any CPU.
+pytestmark = pytest.mark.skipif(nu.bf16_unsupported(emulate=True) is not None,
+                                reason=str(nu.bf16_unsupported(emulate=True)))
 
 U_BF16, U32 = 2.0 ** -8, 2.0 ** -24
 D = torch.float64
@@ -390,7 +393,7 @@ def decided(tq, etq):
 def config(algorithm="td3", precision="bf16", hidden=(64, 64), batch=64, ira=None, **agent):
     c = base.get_config("cheetah", "run", algorithm)
     c.agent.hidden, c.agent.batch_size = hidden, batch
-    c.agent.backend, c.agent.precision = "native", precision
+    c.agent.backend, c.agent.precision, c.agent.bf16_emulate = "native", precision, True
     for key, value in agent.items():
         c.agent[key] = value
     c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default: off)
@@ -477,7 +480,7 @@ ALL = tuple(nu.PARTS)
 def with_fp32_parts(agent, fp32_parts):
     """agent's native update rebuilt to keep `fp32_parts` in fp32; returns the parts the
     reference must round (all the others)."""
-    agent._native = nu.NativeUpdate(agent, agent.precision, fp32_parts)
+    agent._native = nu.NativeUpdate(agent, agent.precision, fp32_parts, emulate=True)
     return tuple(p for p in ALL if p not in fp32_parts)
 
 
@@ -588,11 +591,78 @@ def test_bf16_is_refused_without_the_cpu_feature(tmp_path, monkeypatch):
     fake = tmp_path / "cpuinfo"
     fake.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n")
     monkeypatch.setenv("IRA_CPUINFO", str(fake))
-    with pytest.raises(configlib.ConfigError, match="amx_bf16 nor avx512_bf16.*precision=fp32"):
-        config("td3")
-    config("td3", "fp32")  # fp32 is unaffected
+    with pytest.raises(configlib.ConfigError,
+                       match="amx_bf16 nor avx512_bf16.*precision=fp32.*bf16_emulate=True"):
+        config("td3", bf16_emulate=False)
+    config("td3", "fp32", bf16_emulate=False)  # fp32 is unaffected
+    config("td3")  # agent.bf16_emulate=True lets it run
     fake.write_text("flags\t\t: fpu avx512f avx512_bf16\n")  # AVX512-BF16 without AMX is enough
-    config("td3")
+    config("td3", bf16_emulate=False)
+
+
+def test_emulated_bf16_is_mkls_bf16_path(tmp_path, monkeypatch):
+    """agent.bf16_emulate=True on a CPU without bf16 instructions (simulated through
+    $IRA_CPUINFO) runs MKL's bf16 GEMM: the same bits as amx=False on this CPU, and not
+    fp32's."""
+    data = batches(3, 64, 20, 3)
+    mkl = make_agent(config("ira"), 20, 3)
+    mkl._native = nu.NativeUpdate(mkl, "bf16", amx=False, emulate=True)
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("flags\t\t: fpu sse2 avx2\n")
+    monkeypatch.setenv("IRA_CPUINFO", str(fake))
+    emulated = make_agent(config("ira"), 20, 3)
+    assert emulated._native.net.amx == 0 and emulated._native.net.bf16 == 1
+    fp32 = make_agent(config("ira", "fp32"), 20, 3)
+    for agent in (mkl, emulated, fp32):
+        for b in data:
+            agent.update(b)
+    for a, b, c in zip(mkl._native._flats, emulated._native._flats, fp32._native._flats):
+        assert torch.equal(a, b)
+        assert not torch.equal(a, c)
+
+
+@pytest.mark.parametrize("text,parts", [
+    ("policy+q1", ("policy", "q1")), ("", ()),
+    ("critic_fwd + critic_bwd+policy+q1", ("critic_fwd", "critic_bwd", "policy", "q1"))])
+def test_the_fp32_parts_switch_reaches_the_kernel(text, parts):
+    """agent.bf16_fp32_parts: the kernel gets those parts' bits, and an agent built from
+    the config updates bit for bit as one whose update was built with the parts directly."""
+    agent = make_agent(config("ira", bf16_fp32_parts=text), 20, 3)
+    assert agent._native.fp32_parts == parts
+    assert agent._native.net.fp32_parts == sum(nu.PARTS[p] for p in parts)
+    direct = make_agent(config("ira"), 20, 3)
+    with_fp32_parts(direct, parts)
+    for b in batches(2, 64, 20, 3):
+        agent.update(b)
+        direct.update(b)
+    for a, b in zip(agent._native._flats, direct._native._flats):
+        assert torch.equal(a, b)
+
+
+def test_the_fp32_parts_switch_changes_the_update():
+    """Keeping the critic step in fp32 gives different critic parameters from the default
+    (the switch is not ignored), and closer to the fp32 update's."""
+    data = batches(3, 64, 20, 3)
+    runs = {}
+    for name, precision, parts in (("default", "bf16", "policy+q1"),
+                                   ("critic", "bf16", "policy+q1+critic_fwd+critic_bwd+target"),
+                                   ("fp32", "fp32", "policy+q1")):
+        agent = make_agent(config("td3", precision, policy_delay=1, bf16_fp32_parts=parts),
+                           20, 3)
+        for b in data:
+            agent.update(b)
+        runs[name] = agent.critic_flat.clone()
+    far = (runs["default"] - runs["fp32"]).norm()
+    near = (runs["critic"] - runs["fp32"]).norm()
+    assert near < 0.5 * far
+
+
+@pytest.mark.parametrize("text,precision,match", [
+    ("policy+critic", "bf16", "one of target, rank"), ("q1+q1", "bf16", "once"),
+    ("policy", "fp32", "applies to agent.precision=bf16 only")])
+def test_a_wrong_fp32_parts_switch_is_refused(text, precision, match):
+    with pytest.raises(configlib.ConfigError, match=match):
+        config("td3", precision, bf16_fp32_parts=text)
 
 
 def test_bf16_needs_the_native_backend():
@@ -603,12 +673,18 @@ def test_bf16_needs_the_native_backend():
 
 
 def test_a_config_from_before_the_precision_field_resumes_as_fp32():
-    old = config("td3", "fp32").to_dict()
-    del old["agent"]["precision"]
+    old = config("td3", "fp32", bf16_emulate=False).to_dict()
+    for key in ("precision", "bf16_fp32_parts", "bf16_emulate"):
+        del old["agent"][key]
     filled = configlib.with_added_keys(old)
     assert filled["agent"]["precision"] == "fp32"
+    assert filled["agent"]["bf16_fp32_parts"] == "policy+q1"
+    # agent.bf16_emulate may change on a resume (it changes no number, only the CPUs allowed)
     assert configlib.differing_keys(filled, config("td3", "bf16").to_dict()) == [
         "agent.precision"]
+    assert configlib.differing_keys(
+        filled, config("td3", "bf16", bf16_fp32_parts="policy").to_dict()) == [
+        "agent.bf16_fp32_parts", "agent.precision"]
 
 
 # ---------------------------------------------------------------- end to end
@@ -624,7 +700,8 @@ def _evals(workdir):
 def test_a_bf16_run_resumes_bit_identically(tmp_path):
     args = ["--config=configs/cartpole_balance.py:ira", "--seed=2",
             "--config.agent.backend=native", "--config.agent.precision=bf16",
-            "--config.logging.rerun.enabled=False", *flag_overrides(num_steps=300)]
+            "--config.agent.bf16_emulate=True", "--config.logging.rerun.enabled=False",
+            *flag_overrides(num_steps=300)]
     ref, killed = str(tmp_path / "ref"), str(tmp_path / "killed")
     done = run_binary([*args, f"--workdir={ref}"])
     assert done.returncode == 0, done.stderr[-2000:]
@@ -652,6 +729,16 @@ def test_bf16_is_refused_at_start_up_on_a_cpu_without_it(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: "), p.stderr
     assert "amx_bf16 nor avx512_bf16" in lines[0] and "--config.agent.precision=fp32" in lines[0]
     assert not workdir.exists()  # refused before anything was written
+    p = run_binary(["--config=configs/cartpole_balance.py:td3", f"--workdir={workdir}",
+                    "--config.agent.backend=native", "--config.agent.precision=bf16",
+                    "--config.agent.bf16_emulate=True",
+                    "--config.agent.bf16_fp32_parts=policy+q1+critc_fwd", *flag_overrides()])
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), p.stderr
+    assert "agent.bf16_fp32_parts='policy+q1+critc_fwd'" in lines[0], p.stderr
+    assert "one of target, rank, critic_fwd" in lines[0], p.stderr
+    assert not workdir.exists()
 
 
 @pytest.mark.parametrize("gag_scale", ["q", "grad"])
@@ -661,7 +748,7 @@ def test_the_scale_free_gag_weights_agree_between_precisions(gag_scale):
     from .test_native_update import batches, config, make_agent
     ira = {"gag_scale": gag_scale}
     fp32 = make_agent(config(algorithm="ira", ira=ira))
-    bf16 = make_agent(config(algorithm="ira", ira=ira, precision="bf16"))
+    bf16 = make_agent(config(algorithm="ira", ira=ira, precision="bf16", bf16_emulate=True))
     for b in batches(2, 64, seed=7):
         want, got = fp32.update(b, want_metrics=True), bf16.update(b, want_metrics=True)
     weight = want["ira/q_weight"].item()
@@ -685,6 +772,7 @@ def test_peers_term_agrees_between_precisions():
         c = base.get_config("cheetah", "run", "peer")
         c.agent.hidden, c.agent.batch_size, c.agent.backend = (64, 64), 64, "native"
         c.agent.precision, c.num_steps, c.start_steps, c.peer.beta = precision, 1000, 10, beta
+        c.agent.bf16_emulate = True
         return Agent(configlib.resolve(c), OBS, ACT, seed=3)
 
     fp32, bf16, plain = peer("fp32", 0.5), peer("bf16", 0.5), peer("fp32", 0.0)

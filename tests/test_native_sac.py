@@ -26,6 +26,7 @@ def config(backend="native", hidden=(32, 32), batch=64, policy_delay=1, critics=
     c.agent.batch_size = batch
     c.agent.backend = backend
     c.agent.precision = precision
+    c.agent.bf16_emulate = True  # MKL's generic bf16 code on a CPU without bf16 instructions
     c.agent.policy_delay = policy_delay
     c.agent.num_critics = critics
     for key, value in sac.items():
@@ -197,7 +198,8 @@ def test_the_log_std_bounds_are_respected():
     assert_close(nat._native.critic_grad, grads["critic"][-1], 1e-5, "critic")
 
 
-@pytest.mark.skipif(nu.bf16_unsupported() is not None, reason=str(nu.bf16_unsupported()))
+@pytest.mark.skipif(nu.bf16_unsupported(emulate=True) is not None,
+                    reason=str(nu.bf16_unsupported(emulate=True)))
 def test_bf16_gradients_are_close_to_fp32_and_follow_a_checkpoint():
     fp32 = SACAgent(config(hidden=(64, 64)), OBS, ACT, 3)
     bf16 = SACAgent(config(hidden=(64, 64), precision="bf16"), OBS, ACT, 3)
