@@ -71,7 +71,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--updates", type=int, default=20, help="per kind per round")
-    a = p.parse_args()
+    args = p.parse_args()
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
     setups = {name: build(*spec, g) for name, spec in KINDS.items()}
@@ -80,15 +80,27 @@ def main():
     path = "yes (the hardware path)" if hardware else "no (emulated)"
     print(f"CPU: {cpu_model()}; bf16 instructions: {path}; "
           f"AMX: {native_update.amx_available()}")
+    # one 256^3 product through the kernel's BLAS call: bf16 equals fp32 on the rounded inputs?
+    native = setups["bf16"][0]._native
+    x, y = (torch.randn(256, 256, generator=g).bfloat16() for _ in range(2))
+    out = torch.zeros(256, 256)
+    native.lib.upd_gemm_loop(native_update.ctypes.byref(native.net), 1, 0, 0, 256, 256, 256,
+                             x.data_ptr(), y.data_ptr(), native_update._ptr(out), 1)
+    diff = (out - x.float() @ y.float()).abs().max().item()
+    prod = {bf16: [native.time_product(0, 0, 256, 256, 256, bf16, 50)
+                   for _ in range(args.rounds)] for bf16 in (False, True)}
+    print(f"256^3 product, bf16 inputs: max |bf16 GEMM - fp32 GEMM of the same values| = "
+          f"{diff:g}; fp32 {1e6 * statistics.median(prod[False]):.0f} us, bf16 "
+          f"{1e6 * statistics.median(prod[True]):.0f} us (median of {args.rounds} x 50)")
     for agent, replay, buf in setups.values():
         time_updates(agent, replay, buf, stream, 20)  # warm-up
     times = {name: [] for name in setups}
-    for _ in range(a.rounds):
+    for _ in range(args.rounds):
         for name, (agent, replay, buf) in setups.items():
-            times[name].append(time_updates(agent, replay, buf, stream, a.updates))
+            times[name].append(time_updates(agent, replay, buf, stream, args.updates))
     ref = statistics.median(times["fp32"])
-    print(f"IRA native update, walker sizes ({OBS}/{ACT}), batch {B}, median of {a.rounds} "
-          f"rounds x {a.updates} updates, one thread")
+    print(f"IRA native update, walker sizes ({OBS}/{ACT}), batch {B}, median of {args.rounds} "
+          f"rounds x {args.updates} updates, one thread")
     print(f"{'precision':26} {'ms':>7} {'min ms':>7} {'/ fp32':>7}")
     for name, ts in times.items():
         med = statistics.median(ts)
