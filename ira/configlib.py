@@ -72,12 +72,15 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 # checkpoint.
 BUDGET_KEYS = ("num_steps", "checkpoint_minutes", "agent.bf16_emulate")
 BUDGET_PREFIXES = ("logging.",)
+# agent.bf16_fp32_parts's default, native_update.DEFAULT_FP32_PARTS joined by "+"
+BF16_FP32_PARTS = "policy+q1"
 
 # Fields added after runs were started, with the value that reproduces the code before
 # them: a checkpointed config without one of them reads as having that value.
 ADDED_KEYS: dict[str, Any] = {
     "agent.backend": "torch", "checkpoint_minutes": 10.0, "ira.gag_scale": "none",
-    "agent.precision": "fp32", "agent.bf16_fp32_parts": "policy+q1", "agent.bf16_emulate": False,
+    "agent.precision": "fp32", "agent.bf16_fp32_parts": BF16_FP32_PARTS,
+    "agent.bf16_emulate": False,
     # The alh.* group (no earlier run used it: its defaults).
     "alh.variant": "g", "alh.hypothesis_dim": 64, "alh.hidden": [256, 256], "alh.lr": 3e-4,
     "alh.train_every": 10, "alh.subset_size": None, "alh.noise": 0.2, "alh.eps": 0.03,
@@ -286,7 +289,7 @@ def validate(config: config_dict.ConfigDict) -> None:
                           f"not {config.algorithm}'s: set --config.agent.precision=fp32")
     if config.agent.precision == "bf16":
         _check_bf16(config)
-    elif config.agent.bf16_fp32_parts != "policy+q1":
+    elif config.agent.bf16_fp32_parts != BF16_FP32_PARTS:
         raise ConfigError("agent.bf16_fp32_parts applies to agent.precision=bf16 only: add "
                           "--config.agent.precision=bf16, or leave it out")
     if spec.learner != "ppo" and config.start_steps >= config.num_steps:

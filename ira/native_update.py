@@ -175,7 +175,7 @@ def bf16_unsupported(emulate: bool = False) -> str | None:
     if not emulate and not cpu_flags() & set(BF16_FLAGS):
         return ("agent.precision=bf16 needs a CPU with bf16 matrix instructions, and this one "
                 f"has neither {' nor '.join(BF16_FLAGS)} (/proc/cpuinfo): set "
-                "--config.agent.precision=fp32 (or, to study bf16's numerics at fp32 speed, "
+                "--config.agent.precision=fp32 (or, to study bf16's numerics at about fp32 speed, "
                 "--config.agent.bf16_emulate=True)")
     if _torch_symbol("cblas_gemm_bf16bf16f32") is None:
         return (f"agent.precision=bf16 needs MKL's cblas_gemm_bf16bf16f32, which this PyTorch "

@@ -678,7 +678,8 @@ def test_a_config_from_before_the_precision_field_resumes_as_fp32():
         del old["agent"][key]
     filled = configlib.with_added_keys(old)
     assert filled["agent"]["precision"] == "fp32"
-    assert filled["agent"]["bf16_fp32_parts"] == "policy+q1"
+    assert filled["agent"]["bf16_fp32_parts"] == "+".join(nu.DEFAULT_FP32_PARTS)
+    assert configlib.BF16_FP32_PARTS == base.get_config().agent.bf16_fp32_parts
     # agent.bf16_emulate may change on a resume (it changes no number, only the CPUs allowed)
     assert configlib.differing_keys(filled, config("td3", "bf16").to_dict()) == [
         "agent.precision"]
