@@ -231,6 +231,16 @@ def unsupported(agent) -> str | None:
     return None
 
 
+def from_config(agent, cfg) -> NativeUpdate | None:
+    """The native update `agent` (Agent, SACAgent) gets from its `config.agent` section
+    `cfg`, or None for the torch backend. The bf16 keys are read either way, so that a
+    misspelt part fails on every backend."""
+    fp32_parts, emulate = parse_parts(cfg.bf16_fp32_parts), cfg.bf16_emulate
+    if cfg.backend != "native":
+        return None
+    return NativeUpdate(agent, cfg.precision, fp32_parts, emulate=emulate)
+
+
 class NativeUpdate:
     """Runs `agent`'s updates through the kernel; holds the gradient and work buffers."""
 

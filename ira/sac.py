@@ -74,14 +74,7 @@ class SACAgent:
         self.batch_size = agent.batch_size
         self.backend = agent.backend
         self.precision = agent.precision  # fp32 | bf16 (bf16: native only, validated)
-        # bf16: the parts kept in fp32 (native_update.PARTS), and whether a CPU without bf16
-        # instructions may run it (MKL's generic code)
-        self.fp32_parts = nu.parse_parts(agent.bf16_fp32_parts)
-        self.bf16_emulate = agent.bf16_emulate
-        self._native = None
-        if self.backend == "native":
-            self._native = nu.NativeUpdate(
-                self, self.precision, self.fp32_parts, emulate=self.bf16_emulate)
+        self._native = nu.from_config(self, agent)  # None for the torch backend
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
