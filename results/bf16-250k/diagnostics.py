@@ -13,7 +13,13 @@ import statistics
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-CELLS = {"ira": "fp32", "ira-bf16": "bf16", "ira-bf16c": "bf16, critic step fp32"}
+# (cell, label, seeds or None for all): ira-fp32 is the study's seeds 0-2 (the cell `ira`)
+# and runs/bf16's seeds 3-5, also shown apart.
+CELLS = [("ira", "fp32, seeds 0-2 (Intel)", None),
+         ("ira-fp32", "fp32, seeds 3-5 (AMD)", {3, 4, 5}),
+         ("ira-fp32", "fp32, all seeds", None),
+         ("ira-bf16", "bf16", None),
+         ("ira-bf16c", "bf16, critic step fp32", None)]
 KEYS = ("train/episode_return", "train/q1", "train/td_loss", "ira/neighbour_q_spread",
         "ira/opt_is_nearest", "ira/pi_minus_opt")
 BINS = [(lo, lo + 50_000) for lo in range(0, 250_000, 50_000)]
@@ -37,8 +43,10 @@ def main() -> None:
         print(f"## {key}\n")
         print(f"| cell | seeds | {head} |")
         print("|---|---:|" + "---:|" * len(BINS))
-        for cell, label in CELLS.items():
+        for cell, label, seeds in CELLS:
             files = sorted((HERE / "runs" / "walker-walk" / cell).glob("seed*/metrics.jsonl"))
+            if seeds is not None:
+                files = [f for f in files if int(f.parent.name.removeprefix("seed")) in seeds]
             if not files:
                 continue
             per_seed = [seed_means(f, key) for f in files]
