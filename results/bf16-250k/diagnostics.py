@@ -3,7 +3,8 @@ the mean over each seed's logged values in the bin, then the mean (and each seed
 
   python results/bf16-250k/diagnostics.py > results/bf16-250k/report/diagnostics_walker_ira.md
 
-Reads `runs/walker-walk/<cell>/seed*/metrics.jsonl` here (collect.sh copies them).
+Reads `runs/walker-walk/<cell>/seed*/metrics.jsonl` here (collect.sh copies them). Runs
+whose evaluations have not reached 250k frames are left out, as report.py's --min_frames does.
 """
 
 from __future__ import annotations
@@ -23,6 +24,13 @@ CELLS = [("ira", "fp32, seeds 0-2 (Intel)", None),
 KEYS = ("train/episode_return", "train/q1", "train/td_loss", "ira/neighbour_q_spread",
         "ira/opt_is_nearest", "ira/pi_minus_opt")
 BINS = [(lo, lo + 50_000) for lo in range(0, 250_000, 50_000)]
+MIN_FRAMES = 250_000
+
+
+def finished(run: Path) -> bool:
+    """Whether the run's last evaluation is at MIN_FRAMES or later."""
+    lines = (run / "evals.jsonl").read_text().splitlines()
+    return bool(lines) and json.loads(lines[-1])["frame"] >= MIN_FRAMES
 
 
 def seed_means(path: Path, key: str) -> list[float | None]:
@@ -45,8 +53,8 @@ def main() -> None:
         print("|---|---:|" + "---:|" * len(BINS))
         for cell, label, seeds in CELLS:
             files = sorted((HERE / "runs" / "walker-walk" / cell).glob("seed*/metrics.jsonl"))
-            if seeds is not None:
-                files = [f for f in files if int(f.parent.name.removeprefix("seed")) in seeds]
+            files = [f for f in files if finished(f.parent) and (
+                seeds is None or int(f.parent.name.removeprefix("seed")) in seeds)]
             if not files:
                 continue
             per_seed = [seed_means(f, key) for f in files]
