@@ -48,7 +48,9 @@ class FakeStep:
 
 
 def config(algorithm):
-    return configlib.resolve(base.get_config("cheetah", "run", algorithm))
+    c = base.get_config("cheetah", "run", algorithm)
+    c.agent.backend, c.agent.precision = "torch", "fp32"  # what its logs measured
+    return configlib.resolve(c)
 
 
 def filled_replay(seed=0, n=50_000):

@@ -114,10 +114,13 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    cfg = configlib.resolve(cheetah.get_config("mbpo"))
+    mbpo_c, sac_c = cheetah.get_config("mbpo"), cheetah.get_config("sac")
+    for c in (mbpo_c, sac_c):  # the PyTorch update, what its logs measured
+        c.agent.backend, c.agent.precision = "torch", "fp32"
+    cfg = configlib.resolve(mbpo_c)
     m = cfg.mbpo
     agent = MBPOAgent(cfg, OBS, ACT, seed=0)
-    sac = SACAgent(configlib.resolve(cheetah.get_config("sac")), OBS, ACT, seed=0)
+    sac = SACAgent(configlib.resolve(sac_c), OBS, ACT, seed=0)
     replay = filled(ReplayBuffer(100_000, OBS, ACT, 1), 50_000, 1)
     agent.model.fit(*cheetah_data(600))  # elites and a normaliser for the rollouts
     small = MBPOAgent(cfg, OBS, ACT, seed=0)

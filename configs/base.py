@@ -56,16 +56,21 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.agent.target_noise_clip = 0.5
     c.agent.exploration_noise = 0.1  # std of the Gaussian added to pi(s) while acting
     c.agent.replay_size = 1_000_000
-    # torch: the update in PyTorch (agent.py, the reference); native: the same update on the
-    # CPU in ira/_update.c (ira/native_update.py; 1.4-2.3x faster by algorithm, README; not
-    # for IRA(CL)'s InfoNCE or PPO, which are refused at start-up).
-    c.agent.backend = "torch"
-    # fp32 | bf16: the native update's wide matrix products in bf16 with fp32 accumulation
-    # (AMX; 1.45-2.2x faster per update, bench/update_bf16.log); weights, Adam, losses,
-    # targets and the precision-sensitive products stay fp32 (bench/README.md). Not shown to
-    # learn the same over whole runs (results/bf16-250k/), hence not the default. Refused on
-    # a CPU without bf16 matrix instructions. The torch backend is fp32 only.
-    c.agent.precision = "fp32"
+    # auto | native | torch. torch: the update in PyTorch (agent.py), the reference that
+    # every algorithm and variant runs; native: the same update on the CPU in ira/_update.c
+    # (ira/native_update.py; 1.4-2.3x faster by algorithm, README; not for IRA(CL)'s InfoNCE
+    # or PPO, which it refuses at start-up). auto: native where it implements the learner and
+    # variant, the device is the CPU and gcc (or a cached build) is there; else torch, with a
+    # notice when only the compiler is missing. A run's checkpoint keeps what auto chose.
+    c.agent.backend = "auto"
+    # auto | fp32 | bf16. bf16: the native update's wide matrix products in bf16 with fp32
+    # accumulation (AMX; 1.45-2.2x faster per update, bench/update_bf16.log); weights, Adam,
+    # losses, targets and the precision-sensitive products stay fp32 (bench/README.md).
+    # Refused on a CPU without bf16 matrix instructions; the torch backend is fp32 only.
+    # auto: bf16 for the TD3 learner (TD3, DDPG, IRA and its variants, NNTD3, PEER) on the
+    # native backend where the CPU has bf16 instructions, the runs compared with fp32 in
+    # results/bf16-250k/ (inside fp32's seed-std on every cell); else fp32.
+    c.agent.precision = "auto"
     # bf16 only: the parts of the update kept in fp32, names of ira/native_update.py's PARTS
     # joined by "+" (target, rank, critic_fwd, critic_bwd, q1, q1_bwd, actor_bwd, policy).
     # The default keeps the actor step's forward path, where dQ1/da is taken (bench/README.md).

@@ -72,6 +72,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 # checkpoint.
 BUDGET_KEYS = ("num_steps", "checkpoint_minutes", "agent.bf16_emulate")
 BUDGET_PREFIXES = ("logging.",)
+# Fields whose "auto" resolve() settles for this machine (settle_auto); the checkpoint keeps
+# what they became, so a resume on another machine continues on the same path.
+AUTO_KEYS = ("agent.backend", "agent.precision")
+# The learners ira/_update.c implements; "auto" picks bf16 only for the first, the one whose
+# whole runs were compared with fp32 (results/bf16-250k/).
+NATIVE_LEARNERS = ("td3", "alh", "sac", "mbpo")
 # agent.bf16_fp32_parts's default, native_update.DEFAULT_FP32_PARTS joined by "+"
 BF16_FP32_PARTS = "policy+q1"
 
@@ -105,8 +111,8 @@ ADDED_KEYS: dict[str, Any] = {
 }
 
 _CHOICES = {
-    "agent.backend": ("torch", "native"),
-    "agent.precision": ("fp32", "bf16"),
+    "agent.backend": ("auto", "native", "torch"),
+    "agent.precision": ("auto", "fp32", "bf16"),
     "ira.metric": ("linf", "l1", "l2"),
     "ira.retrieval_backend": ("auto", "native", "torch", "scipy"),
     "ira.representation": ("rde", "infonce", "none"),
@@ -180,8 +186,10 @@ def spec_of(config: config_dict.ConfigDict) -> AlgorithmSpec:
     return ALGORITHMS[name]
 
 
-def resolve(config: config_dict.ConfigDict) -> config_dict.ConfigDict:
-    """Returns a validated copy with the algorithm's defaults filled in."""
+def resolve(config: config_dict.ConfigDict, device: str = "cpu",
+            notices: list[str] | None = None) -> config_dict.ConfigDict:
+    """Returns a validated copy with the algorithm's defaults filled in and the "auto"
+    fields settled for `device` (settle_auto; its notices are appended to `notices`)."""
     config = config_dict.ConfigDict(config.to_dict(), type_safe=True)
     spec = spec_of(config)
     if config.updates_per_step is None:  # first: the mu horizon below counts updates
@@ -203,9 +211,50 @@ def resolve(config: config_dict.ConfigDict) -> config_dict.ConfigDict:
     for path, value in defaults.items():
         if get(config, path) is None:
             _set(config, path, value)
+    settle_auto(config, device, notices if notices is not None else [])
     validate(config)
     config.lock()
     return config
+
+
+def settle_auto(config: config_dict.ConfigDict, device: str, notices: list[str]) -> None:
+    """Replaces agent.backend = "auto" and agent.precision = "auto" by what runs here.
+
+    backend: "native" (ira/_update.c) where it implements the learner and variant, the
+    device is the CPU and the kernel builds (or a build is cached); else "torch", with a
+    notice when only the missing compiler stood in the way. precision: "bf16" for the TD3
+    learner (TD3, DDPG, IRA and its variants, NNTD3, PEER) on the native backend on a CPU
+    with bf16 matrix instructions (bf16_unsupported); else "fp32".
+    """
+    spec, agent = spec_of(config), config.agent
+    if agent.backend == "auto":
+        agent.backend = _auto_backend(config, spec, device, notices)
+    if agent.precision == "auto":
+        agent.precision = "fp32"
+        if agent.backend == "native" and spec.learner == "td3":
+            from ira import native_update
+
+            if native_update.bf16_unsupported() is None:
+                agent.precision = "bf16"
+
+
+def _auto_backend(config: config_dict.ConfigDict, spec: AlgorithmSpec, device: str,
+                  notices: list[str]) -> str:
+    from ira import native, native_update
+
+    infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
+    layers = len(config.agent.hidden) + 1
+    if (device != "cpu" or spec.learner not in NATIVE_LEARNERS or infonce
+            or not 2 <= layers <= native_update.MAX_LAYERS):
+        return "torch"
+    try:
+        native_update.load()
+    except native.NativeBuildError as e:  # CompilerNotFound included
+        notices.append(f"notice: {str(e).split(':')[0]}, so the update runs in PyTorch "
+                       "(1.4-2.3x slower than the native one): install gcc, or set "
+                       "--config.agent.backend=torch to choose this without the notice")
+        return "torch"
+    return "native"
 
 
 def _check_finite(config: config_dict.ConfigDict) -> None:
@@ -417,6 +466,23 @@ def with_added_keys(saved: dict) -> dict:
     return saved
 
 
+def resume_differences(saved_raw: dict, saved: dict, raw: dict) -> list[str]:
+    """The fields in which the config `raw` asks for another run than the checkpointed one
+    (its config as given, `saved_raw`, and as resolved, `saved`; both with_added_keys).
+    An "auto" field (AUTO_KEYS) continues as the checkpoint settled it, so it matches
+    whatever the run resolved to, and so does a value naming what it resolved to."""
+    saved_raw, raw = json.loads(json.dumps(saved_raw)), json.loads(json.dumps(raw))
+    for path in AUTO_KEYS:
+        *parents, leaf = path.split(".")
+        nodes = [saved_raw, saved, raw]
+        for part in parents:
+            nodes = [n.get(part, {}) for n in nodes]
+        old_raw, old, new = (n.get(leaf) for n in nodes)
+        if new == "auto" or new == old:
+            nodes[2][leaf] = old_raw
+    return differing_keys(saved_raw, raw)
+
+
 def with_budget(saved: dict, new: config_dict.ConfigDict) -> config_dict.ConfigDict:
     """The checkpointed (resolved) config with the budget keys taken from `new`."""
     merged = config_dict.ConfigDict(with_added_keys(saved), type_safe=True)
@@ -424,6 +490,16 @@ def with_budget(saved: dict, new: config_dict.ConfigDict) -> config_dict.ConfigD
         _set(merged, path, get(new, path))
     with merged.unlocked():
         merged.logging = config_dict.ConfigDict(new.logging.to_dict(), type_safe=True)
+    if merged.agent.precision == "bf16":
+        from ira import native_update
+
+        flags = native_update.cpu_flags() & set(native_update.BF16_FLAGS)
+        if not flags and not merged.agent.bf16_emulate:
+            raise ConfigError(
+                "this run trains in bf16 (agent.precision in its checkpoint), and this CPU has "
+                f"neither {' nor '.join(native_update.BF16_FLAGS)}: resume it on a CPU that "
+                "has one, or add --config.agent.bf16_emulate=True (the same rounding, at "
+                "about the fp32 speed)")
     validate(merged)
     merged.lock()
     return merged

@@ -198,17 +198,20 @@ def _main(trainer_box: list) -> None:
             _fail(str(e))
     else:  # nothing renders: no GL at all, whatever MUJOCO_GL says
         os.environ["MUJOCO_GL"] = "disable"
-    try:
-        config = configlib.resolve(loaded)
-    except configlib.ConfigError as e:
-        _fail(str(e))
-    seed = _SEED.value
-    workdir = _WORKDIR.value or os.path.join(
-        "runs", f"{config.env.domain}-{config.env.task}", config.algorithm, f"seed{seed}")
     if _DEVICE.value == "cuda" and not torch.cuda.is_available():
         _fail("--device=cuda but CUDA is not available: pass --device=cpu or auto")
     device = torch.device("cuda" if _DEVICE.value == "cuda" or (
         _DEVICE.value == "auto" and torch.cuda.is_available()) else "cpu")
+    notices: list[str] = []
+    try:
+        config = configlib.resolve(loaded, device=device.type, notices=notices)
+    except configlib.ConfigError as e:
+        _fail(str(e))
+    for line in notices:
+        print(line, file=sys.stderr, flush=True)
+    seed = _SEED.value
+    workdir = _WORKDIR.value or os.path.join(
+        "runs", f"{config.env.domain}-{config.env.task}", config.algorithm, f"seed{seed}")
     if config.agent.backend == "native" and device.type != "cpu":
         _fail(f"agent.backend=native runs on the CPU, not {device}: pass --device=cpu or "
               "--config.agent.backend=torch")
@@ -226,13 +229,17 @@ def _main(trainer_box: list) -> None:
             resume_state = ckpt.load(workdir)
             saved_raw = configlib.with_added_keys(
                 configlib.json.loads(resume_state["config_raw"]))
-            diff = configlib.differing_keys(saved_raw, raw_config)
+            saved = configlib.with_added_keys(configlib.json.loads(resume_state["config"]))
+            diff = configlib.resume_differences(saved_raw, saved, raw_config)
             if diff:
                 raise UsageError(
                     f"{workdir} holds a run with a different config ({', '.join(diff)}): use "
                     "the same config to resume, another --workdir, or --fresh")
             # The budget may change on resume; everything else comes from the checkpoint.
-            config = configlib.with_budget(configlib.json.loads(resume_state["config"]), config)
+            config = configlib.with_budget(saved, config)
+            if config.agent.backend == "native" and device.type != "cpu":
+                raise UsageError(f"{workdir} holds a run on the native update, which runs on "
+                                 f"the CPU, not {device}: resume it with --device=cpu")
         else:
             moved = _move_aside(workdir)
             if moved:
@@ -256,10 +263,12 @@ def _main(trainer_box: list) -> None:
             trainer.load_checkpoint(resume_state)
             clock = trainer.clock()
             logger.text(clock, f"resuming {workdir} from step {clock.step} "
-                        f"(frame {clock.frame}, {len(trainer.state.evals)} evaluations)")
+                        f"(frame {clock.frame}, {len(trainer.state.evals)} evaluations; "
+                        f"{_update_name(config)})")
         else:
             logger.text(clock, f"training {config.algorithm} on {config.env.domain}-"
-                        f"{config.env.task}, seed {seed}, {device}, into {workdir}")
+                        f"{config.env.task}, seed {seed}, {device} ({_update_name(config)}), "
+                        f"into {workdir}")
         summary = trainer.run()
         write_json(os.path.join(workdir, "summary.json"), summary)
         score = summary["score"]
@@ -286,6 +295,12 @@ def _main(trainer_box: list) -> None:
     finally:
         if trainer is not None:
             trainer.close()
+
+
+def _update_name(config) -> str:
+    """How the update runs, for the start-up line: e.g. "native update, bf16"."""
+    backend = {"native": "native", "torch": "PyTorch"}[config.agent.backend]
+    return f"{backend} update, {config.agent.precision}"
 
 
 def run() -> None:

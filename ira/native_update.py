@@ -51,6 +51,7 @@ from ira import native
 _SOURCE = Path(__file__).with_name("_update.c")
 _ABI = 7  # must match UPD_ABI in _update.c
 _MAXL = 8
+MAX_LAYERS = _MAXL  # linear layers per network (hidden layers + 1)
 # metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
 # M_ALPHA, M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss,
 # -mean_b log pi(a|s)
@@ -190,6 +191,11 @@ def amx_available(lib: ctypes.CDLL | None = None) -> bool:
     $IRA_CPUINFO can simulate a CPU without it) and the kernel was built with AMX and got
     the tile state from Linux (upd_amx_available())."""
     return "amx_bf16" in cpu_flags() and bool((lib or _load()).upd_amx_available())
+
+
+def load() -> ctypes.CDLL:
+    """The kernel, built on first use (native.load; raises native.NativeBuildError)."""
+    return _load()
 
 
 def _load() -> ctypes.CDLL:

@@ -22,9 +22,14 @@ TINY_OVERRIDES = {
 }
 
 
+# In-process tests name the update they test: the PyTorch reference unless they say
+# otherwise (the binary's tests, flag_overrides, run the default, auto).
+IN_PROCESS = {"agent.backend": "torch", "agent.precision": "fp32"}
+
+
 def tiny_config(algorithm="td3", domain="cartpole", task="balance", **overrides):
     c = base.get_config(domain, task, algorithm)
-    for path, value in {**TINY_OVERRIDES, **overrides}.items():
+    for path, value in {**TINY_OVERRIDES, **IN_PROCESS, **overrides}.items():
         *parents, leaf = path.split(".")
         node = c
         for p in parents:

@@ -16,6 +16,7 @@ OBS, ACT, B = 5, 3, 16
 
 def tiny_config(algorithm):
     c = base.get_config("cheetah", "run", algorithm)
+    c.agent.backend, c.agent.precision = "torch", "fp32"  # the PyTorch update (default: auto)
     c.agent.hidden = (8, 8)
     c.agent.batch_size = B
     c.num_steps = 1000

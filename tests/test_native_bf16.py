@@ -667,7 +667,7 @@ def test_a_wrong_fp32_parts_switch_is_refused(text, precision, match):
 
 def test_bf16_needs_the_native_backend():
     c = base.get_config("cheetah", "run", "td3")
-    c.agent.precision = "bf16"
+    c.agent.backend, c.agent.precision = "torch", "bf16"
     with pytest.raises(configlib.ConfigError, match="agent.backend=native"):
         configlib.resolve(c)
 

@@ -31,9 +31,13 @@ def test_the_default_ira_trains_without_a_compiler(tmp_path):
                    env=no_gcc_env(tmp_path))
     assert p.returncode == 0, p.stderr[-2000:]
     notices = [ln for ln in p.stderr.splitlines() if ln.startswith("notice:")]
-    assert len(notices) == 1, p.stderr[-2000:]
-    assert "gcc was not found" in notices[0] and "scipy" in notices[0]
-    assert "--config.ira.retrieval_backend=scipy" in notices[0]
+    assert len(notices) == 2, p.stderr[-2000:]  # one for the update, one for the search
+    update, search = notices
+    assert "gcc was not found" in update and "the update runs in PyTorch" in update
+    assert "--config.agent.backend=torch" in update
+    assert "gcc was not found" in search and "scipy" in search
+    assert "--config.ira.retrieval_backend=scipy" in search
+    assert "(PyTorch update, fp32)" in p.stderr
     assert (tmp_path / "run" / "summary.json").exists()
     assert not list((tmp_path / "cache" / "ira").glob("*.so"))  # nothing was compiled
 

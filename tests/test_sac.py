@@ -73,6 +73,7 @@ def test_temperature_loss_value_and_its_gradient_direction():
 # ------------------------------------------------------------------ the learner
 def tiny_config(**sac):
     c = base.get_config("cheetah", "run", "sac")
+    c.agent.backend = "torch"  # the PyTorch update (default: auto)
     c.agent.hidden = (H, H)
     c.agent.batch_size = B
     c.num_steps, c.start_steps = 1000, 10

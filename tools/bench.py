@@ -132,10 +132,8 @@ def build(kind: str, obs: int, act: int, data: str = "saturated"):
     c = base.get_config(algorithm=algorithm)
     if kind == "td3_d1":
         c.agent.policy_delay = 1
-    if native:
-        c.agent.backend = "native"
-    if bf16:
-        c.agent.precision = "bf16"
+    c.agent.backend = "native" if native else "torch"
+    c.agent.precision = "bf16" if bf16 else "fp32"
     c.num_steps = 10**7
     c = configlib.resolve(c)
     replay, g = random_replay(obs, act)
