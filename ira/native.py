@@ -20,6 +20,7 @@ import hashlib
 import os
 import platform
 import subprocess
+import sys
 import tempfile
 import threading
 from collections.abc import Sequence
@@ -108,6 +109,9 @@ def _cpu_signature() -> str:
 
 def _compile(source: Path, flags: list[str], out: Path, what: str, instead: str) -> None:
     cmd = ["gcc", *flags, "-shared", "-fPIC", "-pthread", str(source), "-o", str(out), "-lm"]
+    if sys.stderr.isatty():  # a person waits (~10 s, once per machine and source): say why
+        print(f"building the {what} ({source.name}) with gcc, once; cached in {out.parent}",
+              file=sys.stderr, flush=True)
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     except FileNotFoundError as exc:
