@@ -242,9 +242,8 @@ def _auto_backend(config: config_dict.ConfigDict, spec: AlgorithmSpec, device: s
                   notices: list[str]) -> str:
     from ira import native, native_update
 
-    infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
     layers = len(config.agent.hidden) + 1
-    if (device != "cpu" or spec.learner not in NATIVE_LEARNERS or infonce
+    if (device != "cpu" or spec.learner not in NATIVE_LEARNERS or _uses_infonce(config, spec)
             or not 2 <= layers <= native_update.MAX_LAYERS):
         return "torch"
     try:
@@ -255,6 +254,11 @@ def _auto_backend(config: config_dict.ConfigDict, spec: AlgorithmSpec, device: s
                        "--config.agent.backend=torch to choose this without the notice")
         return "torch"
     return "native"
+
+
+def _uses_infonce(config: config_dict.ConfigDict, spec: AlgorithmSpec) -> bool:
+    """IRA(CL): the InfoNCE representation term, which ira/_update.c does not implement."""
+    return spec.anchor == "best_of_k" and config.ira.representation == "infonce"
 
 
 def _check_finite(config: config_dict.ConfigDict) -> None:
@@ -324,16 +328,15 @@ def validate(config: config_dict.ConfigDict) -> None:
         _validate_mbpo(config)
     elif spec.learner == "ppo":
         _validate_ppo(config)
-    if config.agent.backend == "native" and spec.learner not in ("td3", "alh", "sac", "mbpo"):
+    if config.agent.backend == "native" and spec.learner not in NATIVE_LEARNERS:
         raise ConfigError(f"agent.backend=native implements the off-policy updates (the TD3 "
                           f"family, ALH, SAC, MBPO), not {config.algorithm}: set "
                           f"--config.agent.backend=torch")
     if config.agent.backend == "native":
-        infonce = spec.anchor == "best_of_k" and config.ira.representation == "infonce"
-        if infonce:
+        if _uses_infonce(config, spec):
             raise ConfigError("agent.backend=native does not implement "
                               "ira.representation=infonce: set --config.agent.backend=torch")
-    if config.agent.precision == "bf16" and spec.learner not in ("td3", "alh", "sac", "mbpo"):
+    if config.agent.precision == "bf16" and spec.learner not in NATIVE_LEARNERS:
         raise ConfigError(f"agent.precision=bf16 is the native off-policy updates', "
                           f"not {config.algorithm}'s: set --config.agent.precision=fp32")
     if config.agent.precision == "bf16":
