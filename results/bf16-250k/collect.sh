@@ -27,3 +27,4 @@ done
 .venv/bin/python tools/report.py "$out/runs" --out "$out/report" --at 100000,250000 \
   --min_frames 250000
 .venv/bin/python results/bf16-250k/diagnostics.py > "$out/report/diagnostics_walker_ira.md"
+.venv/bin/python results/bf16-250k/pooled.py > "$out/report/pooled_walker_ira.md"
