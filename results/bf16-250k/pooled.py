@@ -24,14 +24,16 @@ FP32 = [("ira", None, "Intel, the study (seeds 0-1 at 2aff51b, seed 2 at d2dbbec
         ("ira-fp32-amd", None, "AMD, 5bf40a4, seeds 0-2"),
         ("ira-fp32-old-amd", None, "AMD, 2aff51b, seeds 0-2")]
 BF16 = [("ira-bf16", {0, 1, 2}, "AMX (Intel), d761d16, seeds 0-2"),
-        ("ira-bf16", {3, 4, 5}, "emulated (AMD), 5bf40a4, seeds 3-5")]
+        ("ira-bf16", {3, 4, 5}, "emulated (AMD), 5bf40a4, seeds 3-5"),
+        ("ira-bf16", set(range(6, 12)), "emulated (AMD), 5bf40a4, seeds 6-11")]
 HIGH = 750.0  # a split read off the runs after they ended (post hoc), not a pre-set bound
 
 
 def runs(cell: str, seeds: set[int] | None) -> list[dict]:
     out = []
     for d in sorted((HERE / cell).glob("seed*")):
-        if seeds is None or int(d.name.removeprefix("seed")) in seeds:
+        if (seeds is None or int(d.name.removeprefix("seed")) in seeds) and (
+                d / "summary.json").exists():  # written when a run ends
             s = json.loads((d / "summary.json").read_text())
             if s["frame"] >= 250_000:
                 out.append(s)
@@ -67,7 +69,8 @@ def main() -> None:
         for cell, seeds, label in cells:
             rs = runs(cell, seeds)
             all_runs += rs
-            print(row(f"{name}: {label}", rs))
+            if rs:
+                print(row(f"{name}: {label}", rs))
         print(row(f"**{name}, all**", all_runs))
         pooled[name] = all_runs
     fp = np.array([r["last_eval"] for r in pooled["fp32"]])
