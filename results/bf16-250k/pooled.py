@@ -2,6 +2,9 @@ r"""walker-walk IRA: every native fp32 run against every bf16 run, pooled.
 
   python results/bf16-250k/pooled.py > results/bf16-250k/report/pooled_walker_ira.md
 
+It also draws every run's evaluation curve, thin, with each update's mean over runs, thick, in
+report/pooled_walker_ira.png.
+
 The four fp32 cells run the same computation: the commits between them change only the order
 of additions in the ranking pass (`bisect/`), and the two machines only MKL's kernels. So
 each run is one draw of the same method, and a seed fixes nothing past the first updates
@@ -30,13 +33,14 @@ HIGH = 750.0  # a split read off the runs after they ended (post hoc), not a pre
 
 
 def runs(cell: str, seeds: set[int] | None) -> list[dict]:
+    """The finished runs' summary.json, each with its folder under "dir"."""
     out = []
     for d in sorted((HERE / cell).glob("seed*")):
         if (seeds is None or int(d.name.removeprefix("seed")) in seeds) and (
                 d / "summary.json").exists():  # written when a run ends
             s = json.loads((d / "summary.json").read_text())
             if s["frame"] >= 250_000:
-                out.append(s)
+                out.append(s | {"dir": d})
     return out
 
 
@@ -50,6 +54,33 @@ def iqm_ci(x: np.ndarray, reps: int = 2000) -> tuple[float, float, float]:
         {"m": (x / 1000.0)[:, None]}, lambda s: np.array([metrics.aggregate_iqm(s)]),
         reps=reps)
     return float(point["m"][0]), float(ci["m"][0, 0]), float(ci["m"][1, 0])
+
+
+def plot(pooled: dict[str, list[Path]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for (name, dirs), colour in zip(pooled.items(), ("tab:blue", "tab:orange")):
+        curves = []
+        for d in dirs:
+            ev = [json.loads(line) for line in (d / "evals.jsonl").read_text().splitlines()]
+            frames = [e["frame"] for e in ev]
+            curves.append([e["eval/return"] for e in ev])
+            ax.plot(frames, curves[-1], color=colour, lw=0.7, alpha=0.45)
+        n = min(len(c) for c in curves)
+        ax.plot(frames[:n], np.mean([c[:n] for c in curves], axis=0), color=colour, lw=2.5,
+                label=f"{name} ({len(dirs)} runs), mean")
+    ax.axhline(HIGH, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("simulator frames")
+    ax.set_ylabel("evaluation return")
+    ax.set_title("walker-walk IRA, native update: every fp32 and bf16 run")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def row(label: str, rs: list[dict]) -> str:
@@ -87,11 +118,14 @@ def main() -> None:
     u = stats.mannwhitneyu(fp, bf, alternative="two-sided")
     hi_fp, hi_bf = int((fp >= HIGH).sum()), int((bf >= HIGH).sum())
     fisher = stats.fisher_exact([[hi_fp, len(fp) - hi_fp], [hi_bf, len(bf) - hi_bf]])
+    plot({k: [r["dir"] for r in v] for k, v in pooled.items()},
+         HERE.parent.parent / "report" / "pooled_walker_ira.png")
     print(f"\nMann-Whitney U on the returns at 250k: U = {u.statistic:.0f}, two-sided p = "
           f"{u.pvalue:.2f}.\n")
     print(f"Runs at or above {HIGH:.0f} at 250k (a split chosen after seeing the runs): fp32 "
           f"{hi_fp} of {len(fp)}, bf16 {hi_bf} of {len(bf)} (highest bf16 {bf.max():.1f}); "
-          f"Fisher's exact test, two-sided p = {fisher.pvalue:.2f}.")
+          f"Fisher's exact test, two-sided p = {fisher.pvalue:.2f}.\n")
+    print("Every run's curve: `pooled_walker_ira.png`.")
 
 
 if __name__ == "__main__":
