@@ -1,6 +1,10 @@
 """Whether two runs took the same trajectory: every row of metrics.jsonl and evals.jsonl that
 both runs logged (same step, update and keys; wall-clock fields left out) compared on the keys
-they share. Usage: python compare.py RUN_A RUN_B"""
+they share. Usage: python compare.py RUN_A RUN_B
+
+results/gag-scale/reuse_check.py is the same check on the training metrics alone (on these
+two runs: 45 rows, 0 differ); this one adds the evaluations, which the bisect's claim covers.
+"""
 import json
 import sys
 from pathlib import Path
