@@ -18,15 +18,16 @@ HERE = Path(__file__).resolve().parent
 # and runs/bf16's seeds 3-5, also shown apart. ira-fp32-amd: seeds 0-2 again, on the AMD
 # EPYC, to tell the seeds from the machine; ira-fp32-old-amd: those seeds on the AMD EPYC at
 # the study's commit 2aff51b, to tell the commit from the machine. ira-bf16's seeds 0-2 ran
-# on AMX (Intel), its seeds 3-5 emulated (agent.bf16_emulate) on the AMD EPYC.
+# on AMX (Intel), its seeds 3-11 emulated (agent.bf16_emulate) on the AMD EPYC.
 CELLS = [("ira", "fp32, seeds 0-2 (Intel)", None),
          ("ira-fp32", "fp32, seeds 3-5 (AMD)", {3, 4, 5}),
-         ("ira-fp32", "fp32, all seeds", None),
+         ("ira-fp32", "fp32, seeds 0-5 (Intel 0-2, AMD 3-5)", None),
          ("ira-fp32-amd", "fp32, seeds 0-2 (AMD)", None),
          ("ira-fp32-old-amd", "fp32 at 2aff51b, seeds 0-2 (AMD)", None),
          ("ira-bf16", "bf16, seeds 0-2 (AMX, Intel)", {0, 1, 2}),
          ("ira-bf16", "bf16, seeds 3-5 (emulated, AMD)", {3, 4, 5}),
-         ("ira-bf16", "bf16, all seeds", None),
+         ("ira-bf16", "bf16, seeds 6-11 (emulated, AMD)", set(range(6, 12))),
+         ("ira-bf16", "bf16, all seeds (0-11)", None),
          ("ira-bf16c", "bf16, critic step fp32", None)]
 KEYS = ("train/episode_return", "train/q1", "train/td_loss", "ira/neighbour_q_spread",
         "ira/opt_is_nearest", "ira/pi_minus_opt")

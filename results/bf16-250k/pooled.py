@@ -35,7 +35,7 @@ HIGH = 750.0  # a split read off the runs after they ended (post hoc), not a pre
 def runs(cell: str, seeds: set[int] | None) -> list[dict]:
     """The finished runs' summary.json, each with its folder under "dir"."""
     out = []
-    for d in sorted((HERE / cell).glob("seed*")):
+    for d in sorted((HERE / cell).glob("seed*"), key=lambda d: int(d.name[4:])):
         if (seeds is None or int(d.name.removeprefix("seed")) in seeds) and (
                 d / "summary.json").exists():  # written when a run ends
             s = json.loads((d / "summary.json").read_text())
