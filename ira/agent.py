@@ -87,11 +87,14 @@ class Agent:
         self._native = nu.from_config(self, agent)  # None for the torch backend
 
     # ------------------------------------------------------------------ acting
-    @torch.no_grad()
     def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """pi(obs) for obs [obs_dim]; with `rng`, plus N(0, sigma) exploration, clipped."""
-        o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
-        action = self.actor(o)[0].cpu().numpy().astype(np.float32)
+        if self.device.type == "cpu":
+            action = self.actor.act_one(obs)  # numpy: no autograd, no torch dispatch
+        else:
+            with torch.no_grad():
+                o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+                action = self.actor(o)[0].cpu().numpy().astype(np.float32)
         if rng is not None:
             noise = rng.normal(0.0, self.exploration_noise, size=action.shape)
             action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)

@@ -66,15 +66,23 @@ class ReplayBuffer:
         self.ptr = 0
         self.size = 0
         self.generator = torch.Generator().manual_seed(seed)
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """numpy views of the storage for `add`: a numpy row write costs ~1 us, a torch one
+        ~5-25 us, and `add` runs once per environment step (`bench/loop_overhead.py`)."""
+        self._views = tuple(getattr(self, name).numpy()
+                            for name in ("obs", "action", "reward", "discount", "next_obs"))
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, discount: float,
             next_obs: np.ndarray) -> None:
         i = self.ptr
-        self.obs[i] = torch.from_numpy(obs)
-        self.action[i] = torch.from_numpy(action)
-        self.reward[i] = reward
-        self.discount[i] = discount
-        self.next_obs[i] = torch.from_numpy(next_obs)
+        v_obs, v_action, v_reward, v_discount, v_next_obs = self._views
+        v_obs[i] = obs
+        v_action[i] = action
+        v_reward[i] = reward
+        v_discount[i] = discount
+        v_next_obs[i] = next_obs
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -118,6 +126,7 @@ class ReplayBuffer:
             full = torch.zeros((self.capacity, *value.shape[1:]))
             full[:len(keep)] = value
             setattr(self, name, full)
+        self._bind_views()
         self.size = len(keep)
         self.ptr = self.size % self.capacity
 
@@ -125,11 +134,10 @@ class ReplayBuffer:
         """Uniform sample with replacement from the filled part of the buffer."""
         if self.size == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        idx = torch.randint(0, self.size, (batch_size,), generator=self.generator)
-        batch = Batch(
-            obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-            discount=self.discount[idx], next_obs=self.next_obs[idx],
-        )
+        idx = torch.randint(0, self.size, (batch_size,), generator=self.generator).numpy()
+        # np.take of the rows: the same copies as tensor[idx] at ~0.4x its time
+        # (`bench/loop_overhead.py`).
+        batch = Batch(*(torch.from_numpy(view.take(idx, axis=0)) for view in self._views))
         if torch.device(device).type != "cpu":
             batch = Batch(*(t.to(device, non_blocking=True)
                             for t in batch.tensors()))
@@ -173,12 +181,19 @@ class ActionBuffer:
         check_fits(4 * self.capacity * self.act_dim,
                    f"the explored-action buffer ({self.capacity} actions)")
         self.data = torch.zeros(self.capacity, self.act_dim)
+        self._view = self.data.numpy()  # one action per environment step: a numpy row write
         self.ptr = 0
         self.size = 0
         self.count = 0
 
     def add(self, actions: torch.Tensor | np.ndarray) -> None:
         """Appends actions [m, act_dim] (or one action [act_dim]), evicting the oldest."""
+        if isinstance(actions, np.ndarray) and actions.shape == (self.act_dim,):
+            self._view[self.ptr] = actions
+            self.ptr = (self.ptr + 1) % self.capacity
+            self.size = min(self.size + 1, self.capacity)
+            self.count += 1
+            return
         actions = torch.as_tensor(actions, dtype=torch.float32).reshape(-1, self.act_dim)
         m = actions.shape[0]
         if m > self.capacity:  # only the newest `capacity` survive

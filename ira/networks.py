@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -69,6 +70,26 @@ class Actor(nn.Module):
         for layer in self.layers[:-1]:
             x = F.relu(layer(x))
         return torch.tanh(self.layers[-1](x))
+
+    def act_one(self, obs: np.ndarray) -> np.ndarray:
+        """pi(obs) for one observation [obs_dim] -> [act_dim] float32, in numpy on the live
+        CPU parameters: the same function as `forward` (equal to fp32 rounding, not bitwise).
+
+        Acting takes one of these per environment step: ~20 us hot where a torch forward of
+        one row (~8 dispatches) takes ~120-150 us (`bench/README.md`, "Around the update").
+        """
+        # Views of the parameters, rebuilt when they were re-bound (flatten_parameters_ and
+        # .to() move every parameter, the first layer's weight included).
+        key = self.layers[0].weight.data_ptr()
+        if key != self.__dict__.get("_np_key"):
+            self._np_layers = [(layer.weight.detach().numpy(), layer.bias.detach().numpy())
+                               for layer in self.layers]
+            self._np_key = key
+        x = np.asarray(obs, dtype=np.float32)
+        *hidden, (w, b) = self._np_layers
+        for wh, bh in hidden:
+            x = np.maximum(wh @ x + bh, 0.0)
+        return np.tanh(w @ x + b)
 
 
 class EnsembleCritic(nn.Module):

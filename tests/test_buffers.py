@@ -119,3 +119,27 @@ def test_replay_add_batch_equals_one_add_per_row_and_resize_keeps_the_newest(siz
     assert many.capacity == new_cap and many.reward[:many.size].tolist() == newest[-new_cap:]
     many.add_batch(obs[:1], act[:1], torch.tensor([99.0]), torch.ones(1), obs[:1])
     assert many.reward[many.time_order()].tolist()[-1] == 99.0  # appended after them
+
+
+def test_sample_draws_the_rows_tensor_indexing_would_and_add_paths_agree():
+    buf = ReplayBuffer(40, 3, 2, seed=5)
+    _fill(buf, 55)  # wrapped around
+    state = buf.generator.get_state()
+    b = buf.sample(16)
+    buf.generator.set_state(state)
+    idx = torch.randint(0, buf.size, (16,), generator=buf.generator)
+    for name, got in zip(("obs", "action", "reward", "discount", "next_obs"), b.tensors()):
+        assert torch.equal(got, getattr(buf, name)[idx]), name
+        assert got.is_contiguous() and got.dtype == torch.float32
+    buf.resize(20)  # new storage: add must write into it, not the old one
+    buf.add(np.full(3, 7, np.float32), np.full(2, 8, np.float32), 9.0, 1.0,
+            np.full(3, 10, np.float32))
+    newest = buf.time_order()[-1]
+    assert buf.reward[newest] == 9.0 and buf.next_obs[newest].tolist() == [10.0] * 3
+    one, many = ActionBuffer(3, 2), ActionBuffer(3, 2)
+    acts = np.arange(10, dtype=np.float32).reshape(5, 2)
+    for a in acts:
+        one.add(a)  # the single-action path
+    many.add(acts)
+    assert torch.equal(one.data, many.data)
+    assert (one.ptr, one.size, one.count) == (many.ptr, many.size, many.count)

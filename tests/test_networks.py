@@ -1,5 +1,6 @@
 """The batched critic ensemble and flat parameters against plain layers and hand values."""
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -62,3 +63,25 @@ def test_flatten_parameters_shares_storage_and_grads():
     g = flat_grad(net(x).sum(), params)
     ref = nn.utils.parameters_to_vector(torch.autograd.grad(net(x).sum(), params))
     assert torch.allclose(g, ref)
+
+
+def test_act_one_is_forward_and_follows_the_live_parameters():
+    torch.manual_seed(0)
+    net = Actor(17, 6)
+    obs = torch.randn(17)
+
+    def check():
+        ref = net(obs.unsqueeze(0))[0].detach().numpy()
+        got = net.act_one(obs.numpy())
+        assert got.dtype == np.float32 and got.shape == (6,)
+        # fp32 sums of 256 products in another order: a few units of 2^-24 per term.
+        np.testing.assert_allclose(got, ref, rtol=0, atol=256 * 2.0**-24 * 8)
+
+    check()
+    flat = flatten_parameters_(net)  # re-binds every parameter: the views must follow
+    check()
+    with torch.no_grad():
+        flat.mul_(1.5)  # an in-place optimizer step is seen without a rebuild
+    check()
+    assert not np.allclose(net.act_one(np.zeros(17, np.float32)),
+                           Actor(17, 6).act_one(np.zeros(17, np.float32)))
