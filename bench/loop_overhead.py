@@ -6,15 +6,16 @@ r"""Where a whole training run's time goes besides the update (the README comman
 Runs `ira.main` in this process, exactly as the README command does (default logging:
 Rerun, MCAP, the rendered evaluation episode), into a temporary --workdir unless one is
 given, with timers around the loop's parts. Prints, in seconds and per policy step, the
-run's wall time split into: the learner's update (`Agent.update` and the native kernel,
-IRA's retrieval included), the minibatch draw, acting (`act` with exploration), the
-environment (`DMCEnv.step` / `reset`), evaluation (whole, and its acting and stepping),
-checkpoints, and the rest (buffer writes, logging, progress, start-up after the imports).
+run's wall time split into: the learner's update (`update` of the TD3 family's `Agent`,
+`SACAgent` or `ALHAgent`, the native kernel and IRA's retrieval included), the minibatch
+draw, acting (`act` with exploration), the environment (`DMCEnv.step` / `reset`),
+the buffer writes, logging, the progress line, evaluation (whole, and its acting, stepping and
+recording), checkpoints, and the rest (the loop itself, start-up after the imports).
 
 A run of `num_steps` steps has `num_steps - start_steps` updates but `num_steps /
 eval_every * eval_episodes * episode length` evaluation steps (5000 per 5000 training
 steps at the defaults), so everything but the update costs a whole run about twice its
-per-step cost; the per-step costs below are what carries to a 125k-step run.
+per-step cost; the per-call costs are what carries to a 125k-step run.
 """
 
 import collections
@@ -36,6 +37,8 @@ def timed(name: str, fn):
     evaluation, to TOTALS['eval: ' + name]."""
 
     def wrapper(*args, **kwargs):
+        if name in _STACK:  # a subclass's method calling its parent's: count it once
+            return fn(*args, **kwargs)
         key = f"eval: {name}" if _STACK and _STACK[-1] == "evaluation" else name
         _STACK.append(name)
         t = time.perf_counter()
@@ -50,11 +53,12 @@ def timed(name: str, fn):
 
 
 def install() -> None:
-    from ira import agent, buffers, envs, logger, loop
+    from ira import agent, alh, buffers, envs, logger, loop, sac
 
+    learners = [(cls, name, name) for cls in (agent.Agent, sac.SACAgent, alh.ALHAgent)
+                for name in ("update", "act")]
     for cls, name, label in [
-        (agent.Agent, "update", "update"),
-        (agent.Agent, "act", "act"),
+        *learners,
         (buffers.ReplayBuffer, "sample", "minibatch draw"),
         (envs.DMCEnv, "step", "env step"),
         (envs.DMCEnv, "reset", "env reset"),

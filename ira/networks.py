@@ -53,6 +53,28 @@ def _uniform_(t: torch.Tensor, fan_in: int, generator: torch.Generator | None) -
         t.uniform_(-bound, bound, generator=generator)
 
 
+def relu_mlp_one(module: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """The last layer's output [out] of `module.layers` (nn.Linear, ReLU between them) for one
+    observation [in], in numpy on the live CPU parameters, float32: what the torch forward
+    computes, equal to fp32 rounding (numpy's gemv adds in another order), not bitwise.
+
+    Acting takes one of these per environment step: ~20 us hot where a torch forward of one
+    row (~8 dispatches) takes ~120-150 us (`bench/README.md`, "Around the update").
+    """
+    # Views of the parameters, rebuilt when they were re-bound (flatten_parameters_ and .to()
+    # move every parameter, the first layer's weight included).
+    key = module.layers[0].weight.data_ptr()
+    if key != module.__dict__.get("_np_key"):
+        module._np_layers = [(layer.weight.detach().numpy(), layer.bias.detach().numpy())
+                             for layer in module.layers]
+        module._np_key = key
+    x = np.asarray(obs, dtype=np.float32)
+    *hidden, (w, b) = module._np_layers
+    for wh, bh in hidden:
+        x = np.maximum(wh @ x + bh, 0.0)
+    return w @ x + b
+
+
 class Actor(nn.Module):
     """Deterministic policy: obs [B, obs_dim] -> tanh-squashed action [B, act_dim]."""
 
@@ -72,24 +94,8 @@ class Actor(nn.Module):
         return torch.tanh(self.layers[-1](x))
 
     def act_one(self, obs: np.ndarray) -> np.ndarray:
-        """pi(obs) for one observation [obs_dim] -> [act_dim] float32, in numpy on the live
-        CPU parameters: the same function as `forward` (equal to fp32 rounding, not bitwise).
-
-        Acting takes one of these per environment step: ~20 us hot where a torch forward of
-        one row (~8 dispatches) takes ~120-150 us (`bench/README.md`, "Around the update").
-        """
-        # Views of the parameters, rebuilt when they were re-bound (flatten_parameters_ and
-        # .to() move every parameter, the first layer's weight included).
-        key = self.layers[0].weight.data_ptr()
-        if key != self.__dict__.get("_np_key"):
-            self._np_layers = [(layer.weight.detach().numpy(), layer.bias.detach().numpy())
-                               for layer in self.layers]
-            self._np_key = key
-        x = np.asarray(obs, dtype=np.float32)
-        *hidden, (w, b) = self._np_layers
-        for wh, bh in hidden:
-            x = np.maximum(wh @ x + bh, 0.0)
-        return np.tanh(w @ x + b)
+        """pi(obs) for one observation [obs_dim] -> [act_dim] float32 (`relu_mlp_one`)."""
+        return np.tanh(relu_mlp_one(self, obs))
 
 
 class EnsembleCritic(nn.Module):
@@ -193,6 +199,16 @@ class SquashedGaussianActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action tanh(mean(obs)): [B, O] -> [B, A]."""
         return torch.tanh(self.distribution(obs)[0])
+
+    def act_one(self, obs: np.ndarray, eps: np.ndarray | None = None) -> np.ndarray:
+        """tanh(mean(obs)), or with standard normal `eps` [act_dim] the sample
+        tanh(mean + std * eps), for one observation [obs_dim] (`relu_mlp_one`): [act_dim]."""
+        head = relu_mlp_one(self, obs)
+        u = head[:self.act_dim]
+        if eps is not None:
+            log_std = np.clip(head[self.act_dim:], self.log_std_min, self.log_std_max)
+            u = u + np.exp(log_std) * eps
+        return np.tanh(u).astype(np.float32)
 
 
 class TanhMLP(nn.Module):

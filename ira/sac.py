@@ -77,17 +77,19 @@ class SACAgent:
         self._native = nu.from_config(self, agent)  # None for the torch backend
 
     # ------------------------------------------------------------------ acting
-    @torch.no_grad()
     def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """tanh(mean(obs)) for obs [obs_dim]; with `rng`, a sample tanh(mean + std * eps)
         with eps ~ N(0, I) drawn from `rng` (the loop's generator, which checkpoints save)."""
-        o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
-        mean, log_std = self.actor.distribution(o)
-        u = mean[0]
-        if rng is not None:
-            eps = torch.from_numpy(rng.standard_normal(self.act_dim).astype(np.float32))
-            u = u + torch.exp(log_std[0]) * eps.to(self.device)
-        return torch.tanh(u).cpu().numpy().astype(np.float32)
+        eps = None if rng is None else rng.standard_normal(self.act_dim).astype(np.float32)
+        if self.device.type == "cpu":
+            return self.actor.act_one(obs, eps)  # numpy: no autograd, no torch dispatch
+        with torch.no_grad():
+            o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+            mean, log_std = self.actor.distribution(o)
+            u = mean[0]
+            if eps is not None:
+                u = u + torch.exp(log_std[0]) * torch.from_numpy(eps).to(self.device)
+            return torch.tanh(u).cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

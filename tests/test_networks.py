@@ -85,3 +85,21 @@ def test_act_one_is_forward_and_follows_the_live_parameters():
     check()
     assert not np.allclose(net.act_one(np.zeros(17, np.float32)),
                            Actor(17, 6).act_one(np.zeros(17, np.float32)))
+
+
+def test_gaussian_act_one_is_the_torch_sample():
+    from ira.networks import SquashedGaussianActor
+
+    torch.manual_seed(1)
+    net = SquashedGaussianActor(17, 6, log_std_min=-5.0, log_std_max=0.5)
+    with torch.no_grad():
+        net.layers[-1].bias[6:] = torch.linspace(-9.0, 3.0, 6)  # both clamp bounds are hit
+    obs, eps = torch.randn(17), torch.randn(6)
+    mean, log_std = (t[0] for t in net.distribution(obs.unsqueeze(0)))
+    tol = 256 * 2.0**-24 * 8
+    np.testing.assert_allclose(net.act_one(obs.numpy()), torch.tanh(mean).detach().numpy(),
+                               rtol=0, atol=tol)
+    sample = torch.tanh(mean + torch.exp(log_std) * eps).detach().numpy()
+    got = net.act_one(obs.numpy(), eps.numpy())
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, sample, rtol=0, atol=tol)
