@@ -7,7 +7,7 @@ Runs `ira.main` in this process, exactly as the README command does (default log
 Rerun, MCAP, the rendered evaluation episode), into a temporary --workdir unless one is
 given, with timers around the loop's parts. Prints, in seconds and per policy step, the
 run's wall time split into: the learner's update (`update` of the TD3 family's `Agent`,
-`SACAgent` or `ALHAgent`, the native kernel and IRA's retrieval included), the minibatch
+`SACAgent`, `ALHAgent` or `PPOAgent`, the native kernel and IRA's retrieval included), the minibatch
 draw, acting (`act` with exploration), the environment (`DMCEnv.step` / `reset`),
 the buffer writes, logging, the progress line, evaluation (whole, and its acting, stepping and
 recording), checkpoints, and the rest (the loop itself, start-up after the imports).
@@ -53,10 +53,12 @@ def timed(name: str, fn):
 
 
 def install() -> None:
-    from ira import agent, alh, buffers, envs, logger, loop, sac
+    from ira import agent, alh, buffers, envs, logger, loop, ppo, sac
 
     learners = [(cls, name, name) for cls in (agent.Agent, sac.SACAgent, alh.ALHAgent)
                 for name in ("update", "act")]
+    learners += [(ppo.PPOAgent, "update", "update"), (ppo.PPOAgent, "act", "act"),
+                 (ppo.PPOAgent, "explore", "act")]  # PPO explores with `explore`
     for cls, name, label in [
         *learners,
         (buffers.ReplayBuffer, "sample", "minibatch draw"),

@@ -53,10 +53,11 @@ def _uniform_(t: torch.Tensor, fan_in: int, generator: torch.Generator | None) -
         t.uniform_(-bound, bound, generator=generator)
 
 
-def relu_mlp_one(module: nn.Module, obs: np.ndarray) -> np.ndarray:
-    """The last layer's output [out] of `module.layers` (nn.Linear, ReLU between them) for one
-    observation [in], in numpy on the live CPU parameters, float32: what the torch forward
-    computes, equal to fp32 rounding (numpy's gemv adds in another order), not bitwise.
+def mlp_one(module: nn.Module, x: np.ndarray, activation=None) -> np.ndarray:
+    """The last layer's output [out] of `module.layers` (nn.Linear; `activation` between
+    them, ReLU if None) for one input [in], in numpy on the live CPU parameters, float32: what
+    the torch forward computes, equal to fp32 rounding (numpy's gemv adds in another order),
+    not bitwise.
 
     Acting takes one of these per environment step: ~20 us hot where a torch forward of one
     row (~8 dispatches) takes ~120-150 us (`bench/README.md`, "Around the update").
@@ -68,10 +69,11 @@ def relu_mlp_one(module: nn.Module, obs: np.ndarray) -> np.ndarray:
         module._np_layers = [(layer.weight.detach().numpy(), layer.bias.detach().numpy())
                              for layer in module.layers]
         module._np_key = key
-    x = np.asarray(obs, dtype=np.float32)
+    x = np.asarray(x, dtype=np.float32)
     *hidden, (w, b) = module._np_layers
     for wh, bh in hidden:
-        x = np.maximum(wh @ x + bh, 0.0)
+        x = wh @ x + bh
+        x = np.maximum(x, 0.0) if activation is None else activation(x)
     return w @ x + b
 
 
@@ -94,8 +96,8 @@ class Actor(nn.Module):
         return torch.tanh(self.layers[-1](x))
 
     def act_one(self, obs: np.ndarray) -> np.ndarray:
-        """pi(obs) for one observation [obs_dim] -> [act_dim] float32 (`relu_mlp_one`)."""
-        return np.tanh(relu_mlp_one(self, obs))
+        """pi(obs) for one observation [obs_dim] -> [act_dim] float32 (`mlp_one`)."""
+        return np.tanh(mlp_one(self, obs))
 
 
 class EnsembleCritic(nn.Module):
@@ -202,8 +204,8 @@ class SquashedGaussianActor(nn.Module):
 
     def act_one(self, obs: np.ndarray, eps: np.ndarray | None = None) -> np.ndarray:
         """tanh(mean(obs)), or with standard normal `eps` [act_dim] the sample
-        tanh(mean + std * eps), for one observation [obs_dim] (`relu_mlp_one`): [act_dim]."""
-        head = relu_mlp_one(self, obs)
+        tanh(mean + std * eps), for one observation [obs_dim] (`mlp_one`): [act_dim]."""
+        head = mlp_one(self, obs)
         u = head[:self.act_dim]
         if eps is not None:
             log_std = np.clip(head[self.act_dim:], self.log_std_min, self.log_std_max)
@@ -231,3 +233,7 @@ class TanhMLP(nn.Module):
         for layer in self.layers[:-1]:
             x = torch.tanh(layer(x))
         return self.layers[-1](x)
+
+    def forward_one(self, x: np.ndarray) -> np.ndarray:
+        """`forward` of one input [in] -> [out] in numpy (`mlp_one`)."""
+        return mlp_one(self, x, np.tanh)

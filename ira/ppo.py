@@ -56,7 +56,10 @@ class RunningMeanStd:
         """Adds the samples x [N, *shape]."""
         x = np.asarray(x, np.float64)
         n = x.shape[0]
-        batch_mean, batch_var = x.mean(axis=0), x.var(axis=0)
+        if n == 1:  # one step's sample (every step): the same numbers without the reductions
+            batch_mean, batch_var = x[0], 0.0
+        else:
+            batch_mean, batch_var = x.mean(axis=0), x.var(axis=0)
         total = self.count + n
         delta = batch_mean - self.mean
         m2 = self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total
@@ -94,6 +97,8 @@ class Rollout:
         self.discount = torch.zeros(capacity)
         self.last = torch.zeros(capacity)
         self.size = 0
+        # numpy views for `add`, one row per environment step (a torch row write is ~5-25 us)
+        self._views = tuple(getattr(self, k).numpy() for k in self.FIELDS)
 
     @property
     def full(self) -> bool:
@@ -102,12 +107,9 @@ class Rollout:
     def add(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, reward: float,
             discount: float, last: bool) -> None:
         i = self.size
-        self.obs[i] = torch.from_numpy(obs)
-        self.next_obs[i] = torch.from_numpy(next_obs)
-        self.action[i] = torch.from_numpy(action)
-        self.reward[i] = reward
-        self.discount[i] = discount
-        self.last[i] = float(last)
+        for view, value in zip(self._views, (obs, next_obs, action, reward, discount,
+                                             float(last))):
+            view[i] = value
         self.size = i + 1
 
     def state_dict(self) -> dict:
@@ -202,24 +204,27 @@ class PPOAgent:
         return scaled
 
     # ------------------------------------------------------------------ acting
-    def _mean(self, obs_n: np.ndarray) -> torch.Tensor:
-        return self.net.mean(torch.from_numpy(obs_n).to(self.device).unsqueeze(0))[0]
+    def _mean(self, obs_n: np.ndarray) -> np.ndarray:
+        """The policy mean [A] for one normalised observation [O] (numpy on the CPU)."""
+        if self.device.type == "cpu":
+            return self.net.mean.forward_one(obs_n)
+        with torch.no_grad():
+            o = torch.from_numpy(obs_n).to(self.device).unsqueeze(0)
+            return self.net.mean(o)[0].cpu().numpy()
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Evaluation: the mean action for obs [obs_dim], clipped to [-1, 1], with the
         normaliser's statistics as they are (not updated)."""
-        mean = self._mean(self.normalize(obs, update=False)).cpu().numpy()
+        mean = self._mean(self.normalize(obs, update=False))
         return np.clip(mean, -1.0, 1.0).astype(np.float32)
 
-    @torch.no_grad()
     def explore(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Training: a ~ N(mean(s), std^2) for obs [obs_dim], eps drawn from `rng`. The first
         observation of an episode enters the normaliser here, the others in `store`."""
         if self._obs_n is None:
             self._obs_n = self.normalize(obs, update=True)
-        mean = self._mean(self._obs_n).cpu().numpy()
-        std = torch.exp(self.net.log_std).cpu().numpy()
+        mean = self._mean(self._obs_n)
+        std = np.exp(self.net.log_std.detach().cpu().numpy())
         return (mean + std * rng.standard_normal(self.act_dim)).astype(np.float32)
 
     def store(self, action: np.ndarray, step) -> None:

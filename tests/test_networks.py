@@ -103,3 +103,13 @@ def test_gaussian_act_one_is_the_torch_sample():
     got = net.act_one(obs.numpy(), eps.numpy())
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, sample, rtol=0, atol=tol)
+
+
+def test_tanh_mlp_forward_one_is_forward():
+    from ira.networks import TanhMLP
+
+    torch.manual_seed(2)
+    net = TanhMLP(17, 6, (64, 64), out_gain=1.0)
+    x = torch.randn(17)
+    ref = net(x.unsqueeze(0))[0].detach().numpy()
+    np.testing.assert_allclose(net.forward_one(x.numpy()), ref, rtol=0, atol=64 * 2.0**-24 * 8)

@@ -123,6 +123,18 @@ def test_running_mean_std_equals_the_pooled_statistics():
     assert np.array_equal(again.mean, rms.mean) and again.count == rms.count
 
 
+def test_one_sample_update_is_the_general_merge_bit_for_bit():
+    rms = RunningMeanStd((3,))
+    rms.update(np.array([[1.0, -2.0, 0.5]]))
+    row = np.array([[0.3, 7.0, -1.25]])  # the general formula with x.mean / x.var of one row
+    total = rms.count + 1
+    delta = row.mean(axis=0) - rms.mean
+    m2 = rms.var * rms.count + row.var(axis=0) * 1 + delta ** 2 * rms.count * 1 / total
+    want_mean, want_var = rms.mean + delta * 1 / total, m2 / total
+    rms.update(row)
+    assert np.array_equal(rms.mean, want_mean) and np.array_equal(rms.var, want_var)
+
+
 def tiny_config(**ppo):
     c = base.get_config("cheetah", "run", "ppo")
     c.ppo.hidden = (8, 8)
