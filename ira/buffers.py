@@ -69,8 +69,8 @@ class ReplayBuffer:
         self._bind_views()
 
     def _bind_views(self) -> None:
-        """numpy views of the storage for `add`: a numpy row write costs ~1 us, a torch one
-        ~5-25 us, and `add` runs once per environment step (`bench/loop_overhead.py`)."""
+        """numpy views of the storage for `add` and `sample`: a numpy row write costs ~1 us, a
+        torch one ~5-25 us, and `add` runs once per environment step (`bench/loop_overhead.py`)."""
         self._views = tuple(getattr(self, name).numpy()
                             for name in ("obs", "action", "reward", "discount", "next_obs"))
 
