@@ -17,7 +17,7 @@ def get_config(domain: str = "cheetah", task: str = "run",
                algorithm: str = "ira") -> config_dict.ConfigDict:
     c = config_dict.ConfigDict()
 
-    # td3 | ddpg | ira (IRA on TD3) | ira_ddpg | nntd3 | peer | alh | sac | ppo | mbpo.
+    # td3 | ddpg | ira (IRA on TD3) | ira_nogag | ira_ddpg | nntd3 | peer | alh | sac | ppo | mbpo.
     c.algorithm = algorithm
 
     c.env = config_dict.ConfigDict()
@@ -91,10 +91,9 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.ira.infonce_temperature = 0.1
     c.ira.rde_action = "policy"  # policy: phi(s, pi(s)) as Eq. 9; replay: phi(s, a) (authors' code)
     # GAG's mu (Eq. 12), decayed from mu_start to mu_end. None: the algorithm's default,
-    # written resolved to config.json: IRA 0 (GAG off on DMC: the GAG-scale study,
-    # results/gag-scale/, WORKSPACE.md "GAG and the reward scale"); NNTD3's anchor the
-    # paper's 1.0 -> 0.1. A mu_start given alone decays to a tenth of it, so
-    # --config.ira.mu_start=1 is the paper's IRA.
+    # written resolved to config.json: the paper's 1.0 -> 0.1 (ira, ira_ddpg, NNTD3's
+    # anchor); 0 for ira_nogag (IRA without GAG). A mu_start given alone decays to a tenth
+    # of it (--config.ira.mu_start=1.5: 1.5 -> 0.15).
     c.ira.mu_start = placeholder(float)
     c.ira.mu_end = placeholder(float)
     c.ira.mu_schedule = "step"  # step | linear | constant | geometric (authors' code)

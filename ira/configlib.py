@@ -19,12 +19,11 @@ class ConfigError(ValueError):
     """A config value is invalid; the message names the field and what to do."""
 
 
-# IRA's GAG is off by default on DMC: the GAG-scale study (issue 16) found the paper's GAG
-# to be IRA's one measured cost there and no scale-free strength above no GAG; the numbers
-# and the rule that chose this are in WORKSPACE.md ("IRA's default has GAG off") and
-# results/gag-scale/. The paper's IRA: --config.ira.mu_start=1 (mu_end then a tenth of it).
+# GAG's mu (Eq. 12) from 1.0 to 0.1: the paper's, for `ira`, `ira_ddpg` and NNTD3's anchor.
+# `ira_nogag` is the named variant without GAG (mu = 0), the form issue 16's study made the
+# default for a while (results/gag-scale/; issue 40 gave the name `ira` back to the paper).
 PAPER_MU = (1.0, 0.1)
-IRA_MU = (0.0, 0.0)
+NOGAG_MU = (0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,16 +43,17 @@ class AlgorithmSpec:
     learner: str = "td3"
     updates_per_step: int = 1  # the default of the top-level updates_per_step
     # The anchor's strength where ira.mu_start and ira.mu_end are left at None: mu at the
-    # start and at the end of its decay (NNTD3's, and the algorithms that ignore it: the
-    # paper's; IRA's: IRA_MU).
+    # start and at the end of its decay (the paper's; ira_nogag's: NOGAG_MU).
     mu: tuple[float, float] = PAPER_MU
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "td3": AlgorithmSpec(2, 2, 0.2, "none", False),
     "ddpg": AlgorithmSpec(1, 1, 0.0, "none", False),
-    "ira": AlgorithmSpec(2, 1, 0.2, "best_of_k", True, mu=IRA_MU),
-    "ira_ddpg": AlgorithmSpec(1, 1, 0.0, "best_of_k", True, mu=IRA_MU),
+    "ira": AlgorithmSpec(2, 1, 0.2, "best_of_k", True),  # the paper's IRA (GAG on)
+    # IRA without GAG (mu = 0): RDE, retrieval and d = 1 remain (a named variant).
+    "ira_nogag": AlgorithmSpec(2, 1, 0.2, "best_of_k", True, mu=NOGAG_MU),
+    "ira_ddpg": AlgorithmSpec(1, 1, 0.0, "best_of_k", True),
     "nntd3": AlgorithmSpec(2, 2, 0.2, "nearest", True),
     "peer": AlgorithmSpec(2, 2, 0.2, "none", False, peer=True),
     # ALH (Quang & Lauw 2024) on TD3, as the authors' memTD3: d = 2, target smoothing.

@@ -16,8 +16,8 @@ TINY_OVERRIDES = {
     "eval_episodes": 2, "checkpoint_every": 100, "log_every": 50, "agent.hidden": (32, 32),
     "agent.batch_size": 32, "agent.replay_size": 10_000, "ira.buffer_size": 1000,
     "ira.k": 4, "logging.progress": False, "logging.render.enabled": False,
-    # The paper's GAG, so that every IRA test exercises it (IRA's default has it off on DMC,
-    # configlib.IRA_MU; test_config and test_ira check that default).
+    # The paper's GAG (IRA's default, configlib.PAPER_MU), written out so that every IRA
+    # test exercises it whatever the defaults become.
     "ira.mu_start": 1.0, "ira.mu_end": 0.1,
 }
 

@@ -21,7 +21,7 @@ def tiny_config(algorithm):
     c.agent.batch_size = B
     c.num_steps = 1000
     c.start_steps = 10
-    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default: off)
+    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default)
     return configlib.resolve(c)
 
 

@@ -1,5 +1,7 @@
 """Config resolution, validation messages, and proof that every field reaches the code."""
 
+import dataclasses
+
 import pytest
 
 from configs import base
@@ -23,7 +25,7 @@ def test_algorithm_defaults_resolve_and_explicit_values_win():
     assert configlib.resolve(c).agent.policy_delay == 2
 
 
-def test_gag_is_off_by_default_for_ira_and_a_mu_start_alone_decays_to_a_tenth():
+def test_ira_is_the_papers_gag_nogag_is_its_variant_and_a_mu_start_alone_decays_to_a_tenth():
     def mu(algorithm, **ira):
         c = base.get_config(algorithm=algorithm)
         for key, value in ira.items():
@@ -31,12 +33,16 @@ def test_gag_is_off_by_default_for_ira_and_a_mu_start_alone_decays_to_a_tenth():
         r = configlib.resolve(c)
         return r.ira.mu_start, r.ira.mu_end
 
-    assert mu("ira") == mu("ira_ddpg") == configlib.IRA_MU == (0.0, 0.0)  # issue 16's study
-    assert mu("nntd3") == configlib.PAPER_MU == (1.0, 0.1)  # NNTD3's anchor keeps its weight
-    assert mu("ira", mu_start=1.0) == (1.0, 0.1)  # the paper's IRA in one override
+    assert mu("ira") == mu("ira_ddpg") == mu("nntd3") == configlib.PAPER_MU == (1.0, 0.1)
+    assert mu("ira_nogag") == configlib.NOGAG_MU == (0.0, 0.0)  # the variant without GAG
+    assert mu("ira_nogag", mu_start=1.0) == (1.0, 0.1)  # ... which one override turns back
     assert mu("ira", mu_start=1.5) == pytest.approx((1.5, 0.15))
     assert mu("ira", mu_start=0.03, mu_end=0.0) == (0.03, 0.0)  # both given: both win
-    assert mu("ira", mu_end=0.2) == (0.0, 0.2)
+    assert mu("ira", mu_end=0.2) == (1.0, 0.2)
+    assert mu("ira_nogag", mu_end=0.2) == (0.0, 0.2)
+    # Every other switch of the variant is IRA's.
+    spec, nogag = configlib.ALGORITHMS["ira"], configlib.ALGORITHMS["ira_nogag"]
+    assert dataclasses.replace(nogag, mu=spec.mu) == spec
 
 
 @pytest.mark.parametrize("path,value,match", [

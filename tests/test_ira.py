@@ -117,10 +117,10 @@ def reference_step(cfg, nets, opts, b, noise, buf, it):
                     tp.lerp_(p, 0.005)
 
 
-def test_default_ira_updates_its_actor_without_gag():
-    """IRA's default (configlib.IRA_MU): mu = 0, so the actor's loss is the Q term alone,
+def test_ira_nogag_updates_its_actor_without_gag():
+    """IRA without GAG (configlib.NOGAG_MU): mu = 0, so the actor's loss is the Q term alone,
     while the neighbours are still retrieved for RDE."""
-    cfg, agent, _ = make("ira", **{"ira.mu_start": None, "ira.mu_end": None})
+    cfg, agent, _ = make("ira_nogag", **{"ira.mu_start": None, "ira.mu_end": None})
     assert (cfg.ira.mu_start, cfg.ira.mu_end) == (0.0, 0.0)
     g = torch.Generator().manual_seed(1)
     for _ in range(3):

@@ -396,7 +396,7 @@ def config(algorithm="td3", precision="bf16", hidden=(64, 64), batch=64, ira=Non
     c.agent.backend, c.agent.precision, c.agent.bf16_emulate = "native", precision, True
     for key, value in agent.items():
         c.agent[key] = value
-    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default: off)
+    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default)
     for key, value in (ira or {}).items():
         c.ira[key] = value
     c.num_steps, c.start_steps, c.ira.buffer_size = 1000, 10, 500

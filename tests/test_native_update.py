@@ -25,7 +25,7 @@ def config(algorithm="td3", backend="native", hidden=(32, 32), batch=64, ira=Non
     c.agent.backend = backend
     for key, value in agent.items():
         c.agent[key] = value
-    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default: off)
+    c.ira.mu_start, c.ira.mu_end = configlib.PAPER_MU  # GAG on (IRA's default)
     for key, value in (ira or {}).items():
         c.ira[key] = value
     c.num_steps = 1000
