@@ -21,6 +21,9 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.algorithm = algorithm
 
     c.env = config_dict.ConfigDict()
+    # dmc: dm_control's suite (domain, task); gym: Gymnasium's MuJoCo tasks, the paper's
+    # benchmark, with the id <domain>-<task> (e.g. HalfCheetah, v5; configs/gym/).
+    c.env.suite = "dmc"
     c.env.domain = domain
     c.env.task = task
     c.env.action_repeat = 2  # published DMC results use 2

@@ -84,7 +84,8 @@ BF16_FP32_PARTS = "policy+q1"
 # Fields added after runs were started, with the value that reproduces the code before
 # them: a checkpointed config without one of them reads as having that value.
 ADDED_KEYS: dict[str, Any] = {
-    "agent.backend": "torch", "checkpoint_minutes": 10.0, "ira.gag_scale": "none",
+    "env.suite": "dmc", "agent.backend": "torch", "checkpoint_minutes": 10.0,
+    "ira.gag_scale": "none",
     "agent.precision": "fp32", "agent.bf16_fp32_parts": BF16_FP32_PARTS,
     "agent.bf16_emulate": False,
     # The alh.* group (no earlier run used it: its defaults).
@@ -111,6 +112,7 @@ ADDED_KEYS: dict[str, Any] = {
 }
 
 _CHOICES = {
+    "env.suite": ("dmc", "gym"),
     "agent.backend": ("auto", "native", "torch"),
     "agent.precision": ("auto", "fp32", "bf16"),
     "ira.metric": ("linf", "l1", "l2"),
@@ -278,7 +280,7 @@ def validate(config: config_dict.ConfigDict) -> None:
     _check_finite(config)
 
     try:
-        envs.check_task(config.env.domain, config.env.task)
+        envs.check(config.env.suite, config.env.domain, config.env.task)
     except envs.UnknownTaskError as e:
         raise ConfigError(str(e)) from None
     for path in (*_POSITIVE, *_POSITIVE_BY_LEARNER.get(spec.learner, ())):
@@ -395,10 +397,17 @@ def _validate_sac(config: config_dict.ConfigDict) -> None:
 
 def _validate_mbpo(config: config_dict.ConfigDict) -> None:
     m = config.mbpo
-    if config.env.domain == "lqr":
+    if config.env.suite == "dmc" and config.env.domain == "lqr":
         raise ConfigError("mbpo's model rollouts have no termination function, and lqr is the "
                           "one suite domain whose episodes terminate: pick another "
                           "--config.env.domain")
+    if config.env.suite == "gym":
+        from ira import gym_envs
+
+        if gym_envs.terminates(config.env.domain):
+            raise ConfigError(f"mbpo's model rollouts have no termination function, and "
+                              f"{config.env.domain}'s episodes terminate: use it on "
+                              "HalfCheetah or Reacher (configs/gym/), or a DMC task")
     if m.num_elites > m.ensemble_size:
         raise ConfigError(f"mbpo.num_elites ({m.num_elites}) must not exceed "
                           f"mbpo.ensemble_size ({m.ensemble_size}): set --config.mbpo.num_elites")

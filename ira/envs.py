@@ -1,4 +1,5 @@
-"""dm_control suite tasks behind a small, flat, float32 interface.
+"""Environments behind a small, flat, float32 interface: dm_control's suite here, Gymnasium's
+MuJoCo tasks in `ira/gym_envs.py` (`env.suite`); `make` builds either from the config.
 
 Conventions (see WORKSPACE.md):
 - observations are the suite's observation dict flattened in key order, as float32;
@@ -12,12 +13,37 @@ Conventions (see WORKSPACE.md):
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, Protocol
 
 import numpy as np
 
+SUITES = ("dmc", "gym")
+
 
 class UnknownTaskError(ValueError):
-    """The (domain, task) pair is not in the dm_control suite."""
+    """The (domain, task) pair is not a task of the chosen suite."""
+
+
+def check(suite: str, domain: str, task: str) -> None:
+    """Raises UnknownTaskError unless the suite has the task (imports only its registry)."""
+    if suite == "gym":
+        from ira import gym_envs
+
+        gym_envs.check_task(domain, task)
+    elif suite == "dmc":
+        check_task(domain, task)
+    else:
+        raise UnknownTaskError(f"unknown env.suite {suite!r}: set --config.env.suite to one of "
+                               f"{', '.join(SUITES)}")
+
+
+def make(env_config, seed: int):
+    """The environment `env_config` (a config's `env` group) names, seeded with `seed`."""
+    kind = DMCEnv
+    if env_config.suite == "gym":
+        from ira.gym_envs import GymEnv as kind
+    return kind(env_config.domain, env_config.task, seed, env_config.action_repeat,
+                env_config.time_limit)
 
 
 def known_tasks() -> list[tuple[str, str]]:
@@ -55,6 +81,32 @@ class Step:
     discount: float
     last: bool
     frames: int
+
+
+class Env(Protocol):
+    """What the training loop, the evaluation and the sinks use of an environment."""
+
+    domain: str
+    task: str
+    action_repeat: int
+    obs_dim: int
+    act_dim: int
+
+    def reset(self) -> np.ndarray: ...  # [obs_dim] float32
+    def step(self, action: np.ndarray) -> Step: ...  # action [act_dim] in [-1, 1]
+    def rng_state(self) -> Any: ...  # the task RNG's state, plain data (checkpoints)
+    def set_rng_state(self, plain: Any) -> None: ...
+    def render(self, height: int, width: int, camera_id: int | str = 0) -> np.ndarray: ...
+    def close(self) -> None: ...
+
+    @property
+    def physics(self) -> Any: ...  # .model (MjModel) and .data (MjData), for the sinks
+
+    @property
+    def episode_steps(self) -> int | None: ...  # policy steps per episode at most
+
+    @property
+    def control_timestep(self) -> float: ...  # simulated seconds per frame
 
 
 class DMCEnv:
@@ -117,6 +169,28 @@ class DMCEnv:
     def task_random(self) -> np.random.RandomState:
         """The task's RNG: with it restored, the next reset() starts the same episode."""
         return self._env.task.random
+
+    def rng_state(self) -> list:
+        """The task RNG's state as plain data (for checkpoints)."""
+        from ira import checkpoint
+
+        return checkpoint.random_state_to_plain(self.task_random)
+
+    def set_rng_state(self, plain: list) -> None:
+        from ira import checkpoint
+
+        checkpoint.random_state_from_plain(self.task_random, plain)
+
+    @property
+    def episode_steps(self) -> int | None:
+        """Policy steps in one episode (the suite's step limit in frames over the action
+        repeat); None without a time limit."""
+        import math
+
+        limit = getattr(self._env, "_step_limit", None)
+        if limit is None or not math.isfinite(limit):
+            return None
+        return math.ceil(limit / self.action_repeat)
 
     def render(self, height: int, width: int, camera_id: int | str = 0) -> np.ndarray:
         """An RGB frame [height, width, 3] uint8 from the off-screen renderer."""

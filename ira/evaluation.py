@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from ira import faults
-from ira.envs import DMCEnv
+from ira.envs import Env
 from ira.logger import EpisodeRecord
 
 
@@ -75,9 +75,9 @@ class EvalResult:
         return float(np.std(self.returns))
 
 
-def evaluate(agent, env: DMCEnv, episodes: int, gamma: float, record: int = 1,
-             render: Callable[[DMCEnv, int], np.ndarray | None] | None = None,
-             bodies: Callable[[DMCEnv], tuple[np.ndarray, np.ndarray]] | None = None,
+def evaluate(agent, env: Env, episodes: int, gamma: float, record: int = 1,
+             render: Callable[[Env, int], np.ndarray | None] | None = None,
+             bodies: Callable[[Env], tuple[np.ndarray, np.ndarray]] | None = None,
              ) -> EvalResult:
     """Runs `episodes` deterministic episodes; the first `record` come back as full records.
 

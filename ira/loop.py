@@ -21,10 +21,9 @@ import numpy as np
 import torch
 
 from ira import checkpoint as ckpt
-from ira import configlib, faults
+from ira import configlib, envs, faults
 from ira.agent import Agent
 from ira.buffers import ActionBuffer, ReplayBuffer
-from ira.envs import DMCEnv
 from ira.evaluation import evaluate, value_gap
 from ira.logger import Clock, Logger
 
@@ -70,10 +69,8 @@ class Trainer:
         self.hooks = hooks  # optional extra evaluation recording (rendering, 3D scene)
         self.spec = configlib.spec_of(config)
         env_cfg = config.env
-        self.env = DMCEnv(env_cfg.domain, env_cfg.task, seed, env_cfg.action_repeat,
-                          env_cfg.time_limit)
-        self.eval_env = DMCEnv(env_cfg.domain, env_cfg.task, seed + EVAL_SEED_OFFSET,
-                               env_cfg.action_repeat, env_cfg.time_limit)
+        self.env = envs.make(env_cfg, seed)
+        self.eval_env = envs.make(env_cfg, seed + EVAL_SEED_OFFSET)
         self._build_learner(self.env.obs_dim, self.env.act_dim)
         # A learner that adapts while it acts (ALH's hypothesis) is told every transition.
         self._observes = hasattr(self.agent, "observe")
@@ -186,7 +183,7 @@ class Trainer:
 
     def _env_step(self) -> None:
         if self._obs is None:
-            self._episode_start_rng = ckpt.random_state_to_plain(self.env.task_random)
+            self._episode_start_rng = self.env.rng_state()
             self._episode_actions = []
             self._obs = self.env.reset()
             self._episode_return = 0.0
@@ -307,7 +304,7 @@ class Trainer:
     def _replay_episode(self, episode: dict[str, Any]) -> None:
         """Rebuilds the training env mid-episode: reset with the episode's starting RNG,
         then the same actions (MuJoCo is deterministic), checked against the saved obs."""
-        ckpt.random_state_from_plain(self.env.task_random, episode["start_rng"])
+        self.env.set_rng_state(episode["start_rng"])
         obs = self.env.reset()
         actions = episode["actions"].numpy()
         for a in actions:
@@ -336,8 +333,7 @@ class Trainer:
             "replay": self.replay.state_dict() if self.replay is not None else None,
             "action_buffer": self.action_buffer.state_dict() if self.action_buffer else None,
             "rng": {"loop": ckpt.generator_state(self.rng), "global": ckpt.global_rng_state(),
-                    "env": ckpt.random_state_to_plain(self.env.task_random),
-                    "eval_env": ckpt.random_state_to_plain(self.eval_env.task_random)},
+                    "env": self.env.rng_state(), "eval_env": self.eval_env.rng_state()},
             "mid_episode": self._obs is not None,
             "episode": self._episode_state(),
             "logger": json.dumps(self.logger.positions()),
@@ -370,8 +366,8 @@ class Trainer:
         rng = state["rng"]
         ckpt.set_generator_state(self.rng, rng["loop"])
         ckpt.set_global_rng_state(rng["global"])
-        ckpt.random_state_from_plain(self.env.task_random, rng["env"])
-        ckpt.random_state_from_plain(self.eval_env.task_random, rng["eval_env"])
+        self.env.set_rng_state(rng["env"])
+        self.eval_env.set_rng_state(rng["eval_env"])
         self.logger.truncate(json.loads(state["logger"]))
         if self.hooks and state.get("hooks") is not None:
             self.hooks.load_state_dict(state["hooks"])

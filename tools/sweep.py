@@ -48,6 +48,10 @@ TASK_FILES = {  # short name -> config file
     "cheetah": "cheetah", "hopper": "hopper", "walker": "walker", "quadruped": "quadruped",
     "humanoid": "humanoid", "reacher": "reacher", "cartpole_two_poles": "cartpole_two_poles",
     "cartpole_balance": "cartpole_balance",
+    # Gymnasium's MuJoCo tasks, the paper's benchmark (configs/gym/): gym/halfcheetah, ...
+    **{f"gym/{n}": f"gym/{n}" for n in (
+        "halfcheetah", "hopper", "walker2d", "ant", "humanoid", "reacher", "inverted_pendulum",
+        "inverted_double_pendulum")},
 }
 
 
@@ -182,7 +186,7 @@ def make_jobs(root: str, tasks: list[str], algorithms: list[str], seeds: list[in
         cfg_path = os.path.join("configs", f"{TASK_FILES[task]}.py")
         import importlib
 
-        mod = importlib.import_module(f"configs.{TASK_FILES[task]}")
+        mod = importlib.import_module(f"configs.{TASK_FILES[task].replace('/', '.')}")
         c = mod.get_config(alg)
         name = f"{c.env.domain}-{c.env.task}/{alg}{'-' + vname if vname else ''}/seed{seed}"
         workdir = os.path.join(os.path.abspath(root), name)

@@ -18,7 +18,6 @@ them, no probes without Rerun.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -101,16 +100,13 @@ class EvalHooks:
 
 
 def episode_steps(env) -> int | None:
-    """Policy steps in one episode of a `DMCEnv`: the suite's step limit (frames) over the
-    action repeat; None without a time limit."""
-    limit = getattr(getattr(env, "_env", None), "_step_limit", None)  # dm_control's
-    if limit is None or not math.isfinite(limit):
-        return None
-    return math.ceil(limit / env.action_repeat)
+    """Policy steps in one episode of an env (`ira.envs`): its step limit over the action
+    repeat; None without a time limit."""
+    return env.episode_steps
 
 
 def control_timestep(env) -> float:
-    """Seconds per simulator frame of a `DMCEnv` (the suite's control timestep)."""
+    """Seconds per simulator frame of an env (`ira.envs`; dm_control's control timestep)."""
     return env.control_timestep
 
 
