@@ -213,3 +213,25 @@ def test_a_gym_run_killed_mid_episode_resumes_bit_identically(tmp_path):
             os.path.join(stopped, "evals.jsonl")) as g:
         assert [json.loads(x)["eval/return"] for x in f] == [json.loads(x)["eval/return"]
                                                              for x in g]
+
+
+def test_report_prints_the_papers_table_form_for_gym_runs_with_published_rows():
+    from tools import gym_table
+    from tools.report import Run
+
+    def run(method, seed, returns):
+        r = np.array(returns, float)
+        return Run(path=f"/x/{method}/seed{seed}", task="HalfCheetah-v5", method=method,
+                   seed=seed, frames=np.arange(1, len(r) + 1) * 5000.0, returns=r,
+                   q_mean=r * np.nan, mc_return=r * np.nan, wall=r * 0, last_evals=2)
+
+    groups = {"HalfCheetah-v5": {"td3": [run("td3", 0, [100, 300, 500]),
+                                         run("td3", 1, [200, 700, 300])]},
+              "cheetah-run": {"td3": [run("td3", 0, [1, 2, 3])]}}
+    text = gym_table.table(groups)
+    row = next(line for line in text.splitlines() if line.startswith("| HalfCheetah-v5 | td3"))
+    # scores 400 and 500 (last 2 evaluations), best 500 and 700
+    assert "| 450 +- 50 (n=2, 15,000 steps) | 600 +- 100 |" in row
+    assert "7442 +- 477" in row and "9637 +- 859" in row  # the paper's TD3, Fujimoto's
+    assert "cheetah-run" not in text  # dm_control tasks are not the paper's table
+    assert gym_table.table({"cheetah-run": groups["cheetah-run"]}) is None

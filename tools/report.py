@@ -55,6 +55,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 from ira.runinfo import read_jsonl  # noqa: E402
+from tools import gym_table  # noqa: E402
 
 ANCHORS = [os.path.join(ROOT, "results", "anchors", name)
            for name in ("dmc_published.csv", "td3_informal.csv", "ppo_published.csv")]
@@ -590,6 +591,11 @@ def main() -> None:
         f.write(at_intro + at_text)
     print(at_text)
 
+    gym = gym_table.table(groups)
+    if gym is not None:
+        with open(os.path.join(a.out, "paper_table.md"), "w") as f:
+            f.write(gym)
+        print(gym)
     header, rows, _ = score_table(groups)
     table = markdown(header, rows)
     score_intro = ("Score: mean of each run's last 10 evaluations (the paper's protocol); "
