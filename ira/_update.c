@@ -48,7 +48,7 @@
 #pragma GCC target("prefer-vector-width=512")
 #endif
 
-#define UPD_ABI 7
+#define UPD_ABI 8
 #define MAXL 8
 
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
@@ -122,16 +122,15 @@ typedef struct {  /* one update */
     /* guided (IRA, NNTD3): upd_policy() has computed pi(s); neighbours are its K nearest */
     int32_t guided, k;
     int32_t rank;                     /* 1: rank the K by min_i Q'_i (IRA); 0: a_opt = nearest */
-    int32_t rde;                      /* 0: none; 1: at (s, pi(s)) (Eq. 9); 2: at the replayed (s, a);
-                                       * 3: PEER, alpha <phi(s, a), phi'(s', a')> (not guided) */
+    int32_t rde;                      /* RDE_*: the critic's representation term */
     float alpha, mu;
     int32_t gag_mean;                 /* 1: GAG averages over action dimensions too */
-    int32_t gag_scale;                /* the Q term's weight: 0 none (1); 1 "q"; 2 "grad" */
+    int32_t gag_scale;                /* GAG_SCALE_*: how the actor's Q term is weighed */
     const float *neighbours;          /* [B, K, A] */
     float *target_q;                  /* out [B, K] (rank) */
     int64_t *opt, *sub;               /* out [B] (rank) */
     float *a_opt;                     /* out [B, A] (guided) */
-    float *metrics;                   /* out [10]: see M_* */
+    float *metrics;                   /* out [M_COUNT]: see M_* */
     float *td_target;                 /* out [B] (optional): y of Eq. 10 */
     /* SAC (upd_sac_update): noise [B, A] above is the critic step's draws for a' ~ pi(.|s') */
     const float *actor_noise;         /* [B, A]: the actor step's draws (update_actor) */
@@ -144,9 +143,92 @@ typedef struct {  /* one update */
  * M_TEMPERATURE, M_ENTROPY (SAC): alpha at the update's start, Eq. 18's loss, -mean log pi */
 enum { M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW, M_ALPHA,
        M_TEMPERATURE, M_ENTROPY, M_COUNT };
+/* upd_call.rde: none; RDE at (s, pi(s)) (Eq. 9); RDE at the replayed (s, a) (the authors'
+ * code); PEER's alpha <phi(s, a), phi'(s', a')> (not guided) */
+enum { RDE_NONE = 0, RDE_POLICY = 1, RDE_REPLAY = 2, RDE_PEER = 3 };
+/* upd_call.gag_scale (ira.gag_scale): the Q term's weight 1; 1 / mean |Q1| ("q");
+ * mean ||dQ1/da|| normalised ("grad") */
+enum { GAG_SCALE_NONE = 0, GAG_SCALE_Q = 1, GAG_SCALE_GRAD = 2 };
 
 int upd_abi_version(void) { return UPD_ABI; }
 int upd_max_layers(void) { return MAXL; }
+
+/* The seam with ira/native_update.py, checked there at load: the size of the two structs it
+ * mirrors with ctypes, the offset of each of their fields by name, and the value of each
+ * named constant both sides use, so that a disagreement is a one-line error, not a crash. */
+typedef struct { const char *name; int64_t value; } upd_entry;
+#define FIELD(s, f) {#f, (int64_t)offsetof(s, f)}
+static const upd_entry NET_FIELDS[] = {
+    FIELD(upd_net, batch), FIELD(upd_net, members), FIELD(upd_net, layers),
+    FIELD(upd_net, max_k), FIELD(upd_net, asz), FIELD(upd_net, csz), FIELD(upd_net, aw),
+    FIELD(upd_net, ab), FIELD(upd_net, atw), FIELD(upd_net, atb), FIELD(upd_net, agw),
+    FIELD(upd_net, agb), FIELD(upd_net, cw), FIELD(upd_net, cb), FIELD(upd_net, ctw),
+    FIELD(upd_net, ctb), FIELD(upd_net, cgw), FIELD(upd_net, cgb), FIELD(upd_net, a_flat),
+    FIELD(upd_net, at_flat), FIELD(upd_net, ag_flat), FIELD(upd_net, a_m), FIELD(upd_net, a_v),
+    FIELD(upd_net, c_flat), FIELD(upd_net, ct_flat), FIELD(upd_net, cg_flat),
+    FIELD(upd_net, c_m), FIELD(upd_net, c_v), FIELD(upd_net, a_n), FIELD(upd_net, c_n),
+    FIELD(upd_net, scratch), FIELD(upd_net, sgemm), FIELD(upd_net, bf16),
+    FIELD(upd_net, gemm_bf16), FIELD(upd_net, a_flat_h), FIELD(upd_net, at_flat_h),
+    FIELD(upd_net, c_flat_h), FIELD(upd_net, ct_flat_h), FIELD(upd_net, scratch_h),
+    FIELD(upd_net, scratch_n), FIELD(upd_net, trace), FIELD(upd_net, trace_cap),
+    FIELD(upd_net, fp32_parts), FIELD(upd_net, rank_plain), FIELD(upd_net, gaussian),
+    FIELD(upd_net, log_std_min), FIELD(upd_net, log_std_max), FIELD(upd_net, amx),
+};
+static const upd_entry CALL_FIELDS[] = {
+    FIELD(upd_call, obs), FIELD(upd_call, action), FIELD(upd_call, reward),
+    FIELD(upd_call, discount), FIELD(upd_call, next_obs), FIELD(upd_call, noise),
+    FIELD(upd_call, gamma), FIELD(upd_call, tau), FIELD(upd_call, noise_std),
+    FIELD(upd_call, noise_clip), FIELD(upd_call, update_actor), FIELD(upd_call, beta1),
+    FIELD(upd_call, beta2), FIELD(upd_call, eps), FIELD(upd_call, c_step),
+    FIELD(upd_call, c_bias2_sqrt), FIELD(upd_call, a_step), FIELD(upd_call, a_bias2_sqrt),
+    FIELD(upd_call, guided), FIELD(upd_call, k), FIELD(upd_call, rank), FIELD(upd_call, rde),
+    FIELD(upd_call, alpha), FIELD(upd_call, mu), FIELD(upd_call, gag_mean),
+    FIELD(upd_call, gag_scale), FIELD(upd_call, neighbours), FIELD(upd_call, target_q),
+    FIELD(upd_call, opt), FIELD(upd_call, sub), FIELD(upd_call, a_opt),
+    FIELD(upd_call, metrics), FIELD(upd_call, td_target), FIELD(upd_call, actor_noise),
+    FIELD(upd_call, log_alpha), FIELD(upd_call, alpha_m), FIELD(upd_call, alpha_v),
+    FIELD(upd_call, t_step), FIELD(upd_call, t_bias2_sqrt), FIELD(upd_call, target_entropy),
+};
+#undef FIELD
+#define CONSTANT(c) {#c, (int64_t)(c)}
+static const upd_entry CONSTANTS[] = {
+    CONSTANT(MAXL), CONSTANT(M_CRITIC), CONSTANT(M_TD), CONSTANT(M_Q1), CONSTANT(M_Q2),
+    CONSTANT(M_Y), CONSTANT(M_ACTOR), CONSTANT(M_RDE), CONSTANT(M_GAG), CONSTANT(M_QW),
+    CONSTANT(M_GAGW), CONSTANT(M_ALPHA), CONSTANT(M_TEMPERATURE), CONSTANT(M_ENTROPY),
+    CONSTANT(M_COUNT), CONSTANT(RDE_NONE), CONSTANT(RDE_POLICY), CONSTANT(RDE_REPLAY),
+    CONSTANT(RDE_PEER), CONSTANT(GAG_SCALE_NONE), CONSTANT(GAG_SCALE_Q),
+    CONSTANT(GAG_SCALE_GRAD), CONSTANT(PART_TARGET), CONSTANT(PART_RANK),
+    CONSTANT(PART_CRITIC_FWD), CONSTANT(PART_CRITIC_BWD), CONSTANT(PART_Q1),
+    CONSTANT(PART_Q1_BWD), CONSTANT(PART_ACTOR_BWD), CONSTANT(PART_POLICY),
+};
+#undef CONSTANT
+
+static const upd_entry *seam_table(int which, int *count) {
+    switch (which) {
+    case 0: *count = (int)(sizeof NET_FIELDS / sizeof *NET_FIELDS); return NET_FIELDS;
+    case 1: *count = (int)(sizeof CALL_FIELDS / sizeof *CALL_FIELDS); return CALL_FIELDS;
+    default: *count = (int)(sizeof CONSTANTS / sizeof *CONSTANTS); return CONSTANTS;
+    }
+}
+
+/* which: 0 upd_net, 1 upd_call: its sizeof */
+int64_t upd_seam_sizeof(int which) {
+    return which == 0 ? (int64_t)sizeof(upd_net) : (int64_t)sizeof(upd_call);
+}
+/* which: 0 upd_net's fields, 1 upd_call's, 2 the named constants: how many */
+int upd_seam_count(int which) {
+    int count;
+    seam_table(which, &count);
+    return count;
+}
+/* the i-th entry's name, and its offset (fields) or value (constants) in *value */
+const char *upd_seam_entry(int which, int i, int64_t *value) {
+    int count;
+    const upd_entry *t = seam_table(which, &count);
+    if (i < 0 || i >= count) return NULL;
+    *value = t[i].value;
+    return t[i].name;
+}
 
 /* float32 -> bf16, round to nearest even (as torch's .bfloat16(); NaN -> 0x7fc0) */
 static inline bf16 to_bf16(float f) {
@@ -892,7 +974,7 @@ static void rank_neighbours(const upd_net *n, const upd_call *c, const work *wk,
             c->sub[b] = second;
             for (int d = 0; d < A; d++)
                 c->a_opt[(int64_t)b * A + d] = nb[((int64_t)i * K + best) * A + d];
-            for (int e = 0; e < E && c->rde; e++) {
+            for (int e = 0; e < E && c->rde != RDE_NONE; e++) {
                 const float *phi = layer_out(n->csz, R, wk->ract + (int64_t)e * R * ac, L - 2);
                 const float *src = phi + ((int64_t)i * K + second) * H;
                 float *dst = wk->phi_sub + ((int64_t)e * B + b) * H;
@@ -934,7 +1016,7 @@ int upd_update(const upd_net *n, const upd_call *c) {
     for (int e = 0; e < E; e++) {
         const float *q = critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact);
         for (int r = 0; r < B; r++) y[r] = (e == 0 || q[r] < y[r]) ? q[r] : y[r];
-        if (c->rde == 3)  /* PEER: keep phi'(s', a') [B, H], read where RDE reads phi_sub */
+        if (c->rde == RDE_PEER)  /* keep phi'(s', a') [B, H], read where RDE reads phi_sub */
             memcpy(wk.phi_sub + (int64_t)e * B * H, layer_out(n->csz, B, wk.cact, L - 2),
                    sizeof(float) * B * H);
     }
@@ -949,7 +1031,7 @@ int upd_update(const upd_net *n, const upd_call *c) {
 
     /* ---- neighbours: ranked (IRA) or the nearest (NNTD3) as the anchor a_opt */
     const float *pi = layer_out(n->asz, B, wk.aact, L - 1);  /* valid when guided */
-    const int rde = c->rde == 3 ? 3 : (c->guided ? c->rde : 0);
+    const int rde = c->rde == RDE_PEER ? RDE_PEER : (c->guided ? c->rde : RDE_NONE);
     part = PART_RANK;
     if (c->guided && c->rank) {
         rank_neighbours(n, c, &wk, staged(n, wk.obs, c->obs, (int64_t)B * O),
@@ -962,10 +1044,10 @@ int upd_update(const upd_net *n, const upd_call *c) {
 
     /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 (Eq. 10) + RDE (Eq. 9) or PEER (the
      * same inner product at the replayed (s, a), against phi'(s', a') instead of a_sub's) */
-    const int rows = rde == 1 ? 2 * B : B;  /* RDE at pi(s): rows B.. 2B are (s, pi(s)) */
-    const int off = rde == 1 ? B : 0;
+    const int rows = rde == RDE_POLICY ? 2 * B : B;  /* rows B.. 2B are (s, pi(s)) */
+    const int off = rde == RDE_POLICY ? B : 0;
     concat(n, wk.x, c->obs, O, c->action, A, B);
-    if (rde == 1) concat(n, wk.x + (int64_t)B * I, c->obs, O, pi, A, B);
+    if (rde == RDE_POLICY) concat(n, wk.x + (int64_t)B * I, c->obs, O, pi, A, B);
     double td = 0.0, rde_sum = 0.0;
     for (int e = 0; e < E; e++) {
         float *acts = wk.cact + (int64_t)e * 2 * B * ac;
@@ -1017,14 +1099,14 @@ int upd_update(const upd_net *n, const upd_call *c) {
     const int scale = c->gag_scale;  /* applies guided or not, as agent.py */
     double q1sum = 0.0, q1abs = 0.0;
     for (int r = 0; r < B; r++) { q1sum += q1[r]; q1abs += fabs((double)q1[r]); }
-    float w_q = scale == 1 ? (float)(1.0 / fmax(q1abs / B, 1e-6)) : 1.0f;
+    float w_q = scale == GAG_SCALE_Q ? (float)(1.0 / fmax(q1abs / B, 1e-6)) : 1.0f;
     for (int r = 0; r < B; r++) dq[r] = -w_q / (float)B;
     float *dx = wk.x_next;  /* (s', a') is done with: d loss / d (s, pi(s)) [B, I] */
     part = PART_Q1_BWD;
     critic_backward(n, n->cw, 0, wk.x, B, wk.cact, dq, NULL, NULL, dx, NULL, 0, 0, wk.g0, wk.g1);
     for (int r = 0; r < B; r++)
         for (int j = 0; j < A; j++) wk.dpi[r * A + j] = dx[(int64_t)r * I + O + j];
-    if (scale == 2) {  /* dQ1/da_b = -B dpi_b here (w_q = 1 so far) */
+    if (scale == GAG_SCALE_GRAD) {  /* dQ1/da_b = -B dpi_b here (w_q = 1 so far) */
         double gq = 0.0;
         for (int r = 0; r < B; r++) {
             double nq = 0.0;

@@ -33,8 +33,15 @@ too, and the same tensors (flat parameters, the three Adam states, log alpha) ar
 place, so SAC's checkpoints do not know the backend either (tests/test_native_sac.py).
 
 Only for what the kernel implements: the CPU; TD3, DDPG, IRA (RDE or no representation
-term), IRA on DDPG, NNTD3 and SAC; MLPs with 1 to 7 hidden layers. InfoNCE (IRA(CL)) and PEER
-are refused at start-up (`unsupported`), never run on the other backend silently.
+term), IRA on DDPG, NNTD3, PEER, ALH's TD3 part, SAC and MBPO's SAC; MLPs with 1 to 7 hidden
+layers. InfoNCE (IRA(CL)) is refused at start-up (`unsupported`), never run on the other
+backend silently.
+
+The seam: `_Net` and `_Call` mirror the kernel's `upd_net` and `upd_call` with ctypes, and
+the switch codes (RDE_*, GAG_SCALE_*), the metric slots (M_*) and the parts (PART_*) are
+named on both sides; `_check_seam` compares the structs' sizes, every field's offset and
+every constant with what the kernel reports (`upd_seam_*`) when it is loaded, so a stale or
+mismatched kernel is a one-line error, never a crash or a silently wrong update.
 """
 
 from __future__ import annotations
@@ -49,7 +56,7 @@ import torch
 from ira import native
 
 _SOURCE = Path(__file__).with_name("_update.c")
-_ABI = 7  # must match UPD_ABI in _update.c
+_ABI = 8  # must match UPD_ABI in _update.c
 _MAXL = 8
 MAX_LAYERS = _MAXL  # linear layers per network (hidden layers + 1)
 # metrics vector slots; M_QW, M_GAGW: the weights of the actor step's Q and GAG terms;
@@ -58,6 +65,9 @@ MAX_LAYERS = _MAXL  # linear layers per network (hidden layers + 1)
 (M_CRITIC, M_TD, M_Q1, M_Q2, M_Y, M_ACTOR, M_RDE, M_GAG, M_QW, M_GAGW, M_ALPHA,
  M_TEMPERATURE, M_ENTROPY) = range(13)
 M_COUNT = 13
+# upd_call.rde: the critic's representation term; upd_call.gag_scale: ira.gag_scale's codes
+RDE_NONE, RDE_POLICY, RDE_REPLAY, RDE_PEER = range(4)
+GAG_SCALE = {"none": 0, "q": 1, "grad": 2}
 # The parts of an update (PART_* in _update.c) that NativeUpdate(fp32_parts=...) can keep in
 # fp32 in bf16 precision, and the default: the actor step's forward path, pi(s) and
 # Q1(s, pi(s)), which the policy gradient dQ1/da (a small difference of large terms) is
@@ -216,7 +226,68 @@ def _load() -> ctypes.CDLL:
     lib.upd_gemm_loop.restype = ctypes.c_int
     if lib.upd_max_layers() != _MAXL:
         raise native.NativeBuildError("ira/_update.c and ira/native_update.py disagree on MAXL")
+    _check_seam(lib)
     return lib
+
+
+def constants() -> dict[str, int]:
+    """The named constants this module shares with the kernel (checked by _check_seam)."""
+    named = {"MAXL": _MAXL, "M_COUNT": M_COUNT,
+             "RDE_NONE": RDE_NONE, "RDE_POLICY": RDE_POLICY, "RDE_REPLAY": RDE_REPLAY,
+             "RDE_PEER": RDE_PEER,
+             **{f"GAG_SCALE_{k.upper()}": v for k, v in GAG_SCALE.items()},
+             **{f"PART_{k.upper()}": v for k, v in PARTS.items()}}
+    for i, name in enumerate(("M_CRITIC", "M_TD", "M_Q1", "M_Q2", "M_Y", "M_ACTOR", "M_RDE",
+                              "M_GAG", "M_QW", "M_GAGW", "M_ALPHA", "M_TEMPERATURE",
+                              "M_ENTROPY")):
+        named[name] = i
+    return named
+
+
+def seam(lib: ctypes.CDLL) -> tuple[dict, dict, dict]:
+    """What the kernel reports of the seam: ({struct: sizeof}, {struct: {field: offset}},
+    {constant: value}) for structs "upd_net" and "upd_call"."""
+    lib.upd_seam_sizeof.argtypes = [ctypes.c_int]
+    lib.upd_seam_sizeof.restype = ctypes.c_int64
+    lib.upd_seam_count.argtypes = [ctypes.c_int]
+    lib.upd_seam_count.restype = ctypes.c_int
+    lib.upd_seam_entry.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_int64)]
+    lib.upd_seam_entry.restype = ctypes.c_char_p
+    tables = []
+    for which in range(3):
+        value, entries = ctypes.c_int64(), {}
+        for i in range(lib.upd_seam_count(which)):
+            name = lib.upd_seam_entry(which, i, ctypes.byref(value)).decode()
+            entries[name] = value.value
+        tables.append(entries)
+    sizes = {"upd_net": lib.upd_seam_sizeof(0), "upd_call": lib.upd_seam_sizeof(1)}
+    return sizes, {"upd_net": tables[0], "upd_call": tables[1]}, tables[2]
+
+
+def seam_mismatches(lib: ctypes.CDLL) -> list[str]:
+    """Where the ctypes mirrors or the constants disagree with the kernel (empty: none)."""
+    sizes, fields, consts = seam(lib)
+    out = []
+    for struct, mirror in (("upd_net", _Net), ("upd_call", _Call)):
+        if sizes[struct] != ctypes.sizeof(mirror):
+            out.append(f"sizeof({struct}) {sizes[struct]} vs {ctypes.sizeof(mirror)}")
+        ours = {name: getattr(mirror, name).offset for name, _ in mirror._fields_}
+        for name in sorted(set(ours) | set(fields[struct])):
+            if ours.get(name) != fields[struct].get(name):
+                out.append(f"{struct}.{name} at {fields[struct].get(name)} vs {ours.get(name)}")
+    for name, value in constants().items():
+        if consts.get(name) != value:
+            out.append(f"{name} = {consts.get(name)} vs {value}")
+    return out
+
+
+def _check_seam(lib: ctypes.CDLL) -> None:
+    bad = seam_mismatches(lib)
+    if bad:
+        raise native.NativeBuildError(
+            f"ira/_update.c and ira/native_update.py disagree ({'; '.join(bad[:3])}): the "
+            "kernel and its Python mirror are from different versions; reinstall the "
+            "package, or set --config.agent.backend=torch")
 
 
 def _is_sac(agent) -> bool:
@@ -368,12 +439,13 @@ class NativeUpdate:
             call.target_entropy = agent.target_entropy
         else:
             call.noise_std, call.noise_clip = agent.target_noise, agent.target_noise_clip
-            call.rde = {"rde": 1 if agent.rde_action == "policy" else 2}.get(
-                agent.representation, 0)
+            call.rde = RDE_NONE
+            if agent.representation == "rde":
+                call.rde = RDE_POLICY if agent.rde_action == "policy" else RDE_REPLAY
             call.alpha, call.gag_mean = agent.alpha, int(agent.gag_reduction == "mean")
             if agent.peer_beta > 0:  # PEER: RDE's inner product against phi'(s', a')
-                call.rde, call.alpha = 3, agent.peer_beta
-            call.gag_scale = {"none": 0, "q": 1, "grad": 2}[agent.gag_scale]
+                call.rde, call.alpha = RDE_PEER, agent.peer_beta
+            call.gag_scale = GAG_SCALE[agent.gag_scale]
         call.target_q, call.a_opt = _ptr(self.target_q), _ptr(self.a_opt)
         call.opt, call.sub = self.opt.data_ptr(), self.sub.data_ptr()
         call.metrics, call.td_target = _ptr(self.metrics), _ptr(self.td_target)

@@ -219,3 +219,33 @@ def test_a_config_from_before_the_backend_field_resumes_as_torch():
     assert configlib.differing_keys(filled, config(backend="torch").to_dict()) == []
     assert configlib.differing_keys(filled, config(backend="native").to_dict()) == [
         "agent.backend"]
+
+
+def test_the_ctypes_mirrors_and_constants_match_the_kernel_and_a_mismatch_is_one_line(
+        monkeypatch):
+    """native_update checks its ctypes structs and named constants against the kernel's own
+    sizeof/offsetof and values at load (upd_seam_*), so a stale mirror cannot crash."""
+    import ctypes
+
+    from ira import native
+    from ira import native_update as nu
+
+    lib = nu.load()
+    assert nu.seam_mismatches(lib) == []
+    sizes, fields, consts = nu.seam(lib)
+    assert sizes["upd_call"] == ctypes.sizeof(nu._Call) and len(fields["upd_net"]) == len(
+        nu._Net._fields_)
+    assert consts["RDE_PEER"] == 3 and consts["M_COUNT"] == nu.M_COUNT
+
+    # A mirror with two fields in the wrong order (same size), and a constant off by one.
+    swapped = [f for f in nu._Call._fields_]
+    i, j = [n for n, _ in swapped].index("alpha"), [n for n, _ in swapped].index("mu")
+    swapped[i], swapped[j] = swapped[j], swapped[i]
+    monkeypatch.setattr(nu, "_Call", type("_Call", (ctypes.Structure,), {"_fields_": swapped}))
+    monkeypatch.setattr(nu, "RDE_PEER", 4)
+    bad = nu.seam_mismatches(lib)
+    assert any(b.startswith("upd_call.alpha at") for b in bad), bad
+    assert any(b.startswith("RDE_PEER = 3 vs 4") for b in bad), bad
+    with pytest.raises(native.NativeBuildError) as e:
+        nu._check_seam(lib)
+    assert "\n" not in str(e.value) and "--config.agent.backend=torch" in str(e.value)
