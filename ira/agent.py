@@ -19,12 +19,15 @@ import torch
 
 from ira import configlib, losses
 from ira import native_update as nu
+from ira.algorithms import LearnerDefaults
 from ira.buffers import ActionBuffer, Batch
 from ira.networks import Actor, EnsembleCritic, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
 
 
-class Agent:
+class Agent(LearnerDefaults):
+    native_kernel = "td3"  # ira/_update.c's upd_update
+
     def __init__(self, config, obs_dim: int, act_dim: int, seed: int,
                  device: torch.device | str = "cpu",
                  action_buffer: ActionBuffer | None = None, index=None):

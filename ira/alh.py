@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from ira.agent import Agent
+from ira.algorithms import LearnerDefaults
 from ira.buffers import Batch
 from ira.networks import _uniform_, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
@@ -153,7 +154,7 @@ class HypothesisModel(nn.Module):
 
 
 # ---------------------------------------------------------------- the learner
-class ALHAgent:
+class ALHAgent(LearnerDefaults):
     """TD3 on [s, h] plus the hypothesis model, its prior h_0 and the acting hypotheses.
 
     Acting keeps two hypotheses: the evaluation's, reset to h_0 when an evaluation starts
@@ -164,7 +165,8 @@ class ALHAgent:
     h_0 as it is now. Both go into checkpoints.
     """
 
-    uses_retrieval = False  # what the evaluation records and probes ask
+    adapts = True  # observe() every transition; begin_evaluation() before evaluations
+    native_kernel = "td3"  # its TD3 part (the inner Agent) on upd_update
     action_buffer = None
 
     def __init__(self, config, obs_dim: int, act_dim: int, seed: int,

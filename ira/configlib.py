@@ -7,65 +7,24 @@ and the fix. The binary turns that into a non-zero exit.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from typing import Any
 
 from ml_collections import config_dict
 
+from ira import algorithms
+
 
 class ConfigError(ValueError):
     """A config value is invalid; the message names the field and what to do."""
 
 
-# GAG's mu (Eq. 12) from 1.0 to 0.1: the paper's, for `ira`, `ira_ddpg` and NNTD3's anchor.
-# `ira_nogag` is the named variant without GAG (mu = 0), the form issue 16's study made the
-# default for a while (results/gag-scale/; issue 40 gave the name `ira` back to the paper).
-PAPER_MU = (1.0, 0.1)
-NOGAG_MU = (0.0, 0.0)
-
-
-@dataclasses.dataclass(frozen=True)
-class AlgorithmSpec:
-    """What an algorithm name means in terms of the orthogonal config switches."""
-
-    num_critics: int  # 2: TD3's clipped double Q; 1: DDPG
-    policy_delay: int  # d
-    target_noise: float  # target policy smoothing std (0 for DDPG)
-    anchor: str  # none | best_of_k (IRA's GAG) | nearest (NNTD3)
-    retrieval: bool  # keeps an explored-action buffer and retrieves neighbours
-    peer: bool = False
-    # Which learner runs it: "td3" (ira/agent.py: TD3/DDPG and IRA's family), "alh"
-    # (ira/alh.py: TD3 on [s, hypothesis] with the hypothesis model), "sac" (ira/sac.py) or
-    # "ppo" (ira/ppo.py, on-policy: its own trainer, no replay buffer) or "mbpo"
-    # (ira/mbpo.py: SAC's learner with the dynamics model, its own trainer).
-    learner: str = "td3"
-    updates_per_step: int = 1  # the default of the top-level updates_per_step
-    # The anchor's strength where ira.mu_start and ira.mu_end are left at None: mu at the
-    # start and at the end of its decay (the paper's; ira_nogag's: NOGAG_MU).
-    mu: tuple[float, float] = PAPER_MU
-
-
-ALGORITHMS: dict[str, AlgorithmSpec] = {
-    "td3": AlgorithmSpec(2, 2, 0.2, "none", False),
-    "ddpg": AlgorithmSpec(1, 1, 0.0, "none", False),
-    "ira": AlgorithmSpec(2, 1, 0.2, "best_of_k", True),  # the paper's IRA (GAG on)
-    # IRA without GAG (mu = 0): RDE, retrieval and d = 1 remain (a named variant).
-    "ira_nogag": AlgorithmSpec(2, 1, 0.2, "best_of_k", True, mu=NOGAG_MU),
-    "ira_ddpg": AlgorithmSpec(1, 1, 0.0, "best_of_k", True),
-    "nntd3": AlgorithmSpec(2, 2, 0.2, "nearest", True),
-    "peer": AlgorithmSpec(2, 2, 0.2, "none", False, peer=True),
-    # ALH (Quang & Lauw 2024) on TD3, as the authors' memTD3: d = 2, target smoothing.
-    "alh": AlgorithmSpec(2, 2, 0.2, "none", False, learner="alh"),
-    # SAC: twin critics, actor every update; no target actor, so no target smoothing.
-    "sac": AlgorithmSpec(2, 1, 0.0, "none", False, learner="sac"),
-    # PPO: none of the off-policy switches apply (its settings are under ppo.*).
-    "ppo": AlgorithmSpec(1, 1, 0.0, "none", False, learner="ppo"),
-    # MBPO (Janner et al. 2019): SAC's switches; 20 updates per step (their n_train_repeat
-    # on Walker2d and Hopper; HalfCheetah's 40 is set in configs/cheetah.py).
-    "mbpo": AlgorithmSpec(2, 1, 0.0, "none", False, learner="mbpo", updates_per_step=20),
-}
+# What each algorithm name means and which learner runs it: ira/algorithms.py (re-exported
+# here for the code and tests that read them from configlib).
+AlgorithmSpec, ALGORITHMS, LEARNERS = algorithms.AlgorithmSpec, algorithms.ALGORITHMS, \
+    algorithms.LEARNERS
+PAPER_MU, NOGAG_MU = algorithms.PAPER_MU, algorithms.NOGAG_MU
 
 # Fields a resumed run may change (the budget, what is logged, and whether bf16 may run
 # without bf16 instructions: none changes the learning); everything else must match the
@@ -75,9 +34,10 @@ BUDGET_PREFIXES = ("logging.",)
 # Fields whose "auto" resolve() settles for this machine (settle_auto); the checkpoint keeps
 # what they became, so a resume on another machine continues on the same path.
 AUTO_KEYS = ("agent.backend", "agent.precision")
-# The learners ira/_update.c implements; "auto" picks bf16 only for the first, the one whose
-# whole runs were compared with fp32 (results/bf16-250k/).
-NATIVE_LEARNERS = ("td3", "alh", "sac", "mbpo")
+# The learners ira/_update.c implements (LearnerSpec.native); "auto" picks bf16 only where
+# LearnerSpec.auto_bf16 says so (the TD3 learner, whose whole runs were compared with fp32:
+# results/bf16-250k/).
+NATIVE_LEARNERS = tuple(name for name, entry in LEARNERS.items() if entry.native)
 # agent.bf16_fp32_parts's default, native_update.DEFAULT_FP32_PARTS joined by "+"
 BF16_FP32_PARTS = "policy+q1"
 
@@ -131,20 +91,6 @@ _POSITIVE = (
     "agent.replay_size", "agent.num_critics", "agent.policy_delay", "ira.k",
     "ira.buffer_size", "ira.mu_stages", "ira.mu_decay_steps", "ira.mu_interval",
 )
-# Checked only for the learner that reads them.
-_MBPO_POSITIVE = ("mbpo.ensemble_size", "mbpo.num_elites", "mbpo.model_lr",
-                  "mbpo.model_batch_size", "mbpo.max_holdout", "mbpo.model_train_freq",
-                  "mbpo.rollout_batch_size", "mbpo.epoch_length", "mbpo.model_retain_epochs")
-_POSITIVE_BY_LEARNER = {
-    "sac": ("sac.init_temperature", "sac.temperature_lr"),
-    "mbpo": ("sac.init_temperature", "sac.temperature_lr", *_MBPO_POSITIVE),
-    "ppo": ("ppo.lr", "ppo.adam_eps", "ppo.anneal_steps", "ppo.rollout_steps", "ppo.epochs",
-            "ppo.minibatches", "ppo.clip", "ppo.max_grad_norm", "ppo.obs_clip",
-            "ppo.reward_clip"),
-}
-_NON_NEGATIVE_BY_LEARNER = {"ppo": ("ppo.value_coef", "ppo.entropy_coef"),
-                            "mbpo": ("mbpo.max_epochs_since_update",
-                                     "mbpo.log_var_bound_coef")}
 _NON_NEGATIVE = (
     "start_steps", "agent.actor_lr", "agent.critic_lr", "agent.tau", "agent.target_noise",
     "agent.target_noise_clip", "agent.exploration_noise", "ira.alpha", "ira.mu_start",
@@ -186,6 +132,11 @@ def spec_of(config: config_dict.ConfigDict) -> AlgorithmSpec:
         raise ConfigError(f"unknown algorithm {name!r}: set --config.algorithm to one of "
                           f"{', '.join(ALGORITHMS)}")
     return ALGORITHMS[name]
+
+
+def learner_of(config: config_dict.ConfigDict) -> algorithms.LearnerSpec:
+    """The LearnerSpec (ira/algorithms.py) of the config's algorithm."""
+    return LEARNERS[spec_of(config).learner]
 
 
 def resolve(config: config_dict.ConfigDict, device: str = "cpu",
@@ -233,7 +184,7 @@ def settle_auto(config: config_dict.ConfigDict, device: str, notices: list[str])
         agent.backend = _auto_backend(config, spec, device, notices)
     if agent.precision == "auto":
         agent.precision = "fp32"
-        if agent.backend == "native" and spec.learner == "td3":
+        if agent.backend == "native" and LEARNERS[spec.learner].auto_bf16:
             from ira import native_update
 
             if native_update.bf16_unsupported() is None:
@@ -283,11 +234,12 @@ def validate(config: config_dict.ConfigDict) -> None:
         envs.check(config.env.suite, config.env.domain, config.env.task)
     except envs.UnknownTaskError as e:
         raise ConfigError(str(e)) from None
-    for path in (*_POSITIVE, *_POSITIVE_BY_LEARNER.get(spec.learner, ())):
+    entry = LEARNERS[spec.learner]
+    for path in (*_POSITIVE, *entry.positive):
         value = get(config, path)
         if value is None or value <= 0:
             raise ConfigError(f"{path} must be positive, got {value}: set --config.{path}")
-    for path in (*_NON_NEGATIVE, *_NON_NEGATIVE_BY_LEARNER.get(spec.learner, ())):
+    for path in (*_NON_NEGATIVE, *entry.non_negative):
         value = get(config, path)
         if value is None or value < 0:
             raise ConfigError(f"{path} must be >= 0, got {value}: set --config.{path}")
@@ -321,15 +273,8 @@ def validate(config: config_dict.ConfigDict) -> None:
         if k + 1 > n:
             raise ConfigError(f"ira.k={k} needs an action buffer of at least k+1 actions, but "
                               f"ira.buffer_size={n}: raise --config.ira.buffer_size")
-    if spec.learner == "alh":
-        _validate_alh(config)
-    elif spec.learner == "sac":
-        _validate_sac(config)
-    elif spec.learner == "mbpo":
-        _validate_sac(config)
-        _validate_mbpo(config)
-    elif spec.learner == "ppo":
-        _validate_ppo(config)
+    for check in entry.validators:  # the learner's own fields (LearnerSpec.validators)
+        globals()[check](config)
     if config.agent.backend == "native" and spec.learner not in NATIVE_LEARNERS:
         raise ConfigError(f"agent.backend=native implements the off-policy updates (the TD3 "
                           f"family, ALH, SAC, MBPO), not {config.algorithm}: set "

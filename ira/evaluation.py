@@ -87,7 +87,7 @@ def evaluate(agent, env: Env, episodes: int, gamma: float, record: int = 1,
     returns, lengths, records = [], [], []
     # A learner that adapts while it acts (ALH's adaptive rollout, ira/alh.py) starts each
     # evaluation afresh and is told every transition.
-    adaptive = hasattr(agent, "observe")
+    adaptive = agent.adapts
     if adaptive:
         agent.begin_evaluation()
     for i in range(episodes):
@@ -133,8 +133,7 @@ def _record(agent, index, traj, gamma, frames_per_step, images, pos, quat) -> Ep
     discount = np.asarray(traj["discount"], dtype=np.float32)
     o, a = torch.from_numpy(obs), torch.from_numpy(action)
     # Q at each step with what the policy acted on (ALH: that step's hypothesis).
-    q_fn = getattr(agent, "episode_q_values", agent.q_values)
-    q = q_fn(o, a).T.cpu().numpy()  # [T, E]
+    q = agent.episode_q_values(o, a).T.cpu().numpy()  # [T, E]
     rec = EpisodeRecord(index=index, obs=obs, action=action, reward=reward, discount=discount,
                         q=q, mc_return=discounted_returns(reward, discount, gamma)
                         .astype(np.float32), frames_per_step=frames_per_step, images=images,

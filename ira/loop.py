@@ -20,9 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ira import algorithms, configlib, envs, faults
 from ira import checkpoint as ckpt
-from ira import configlib, envs, faults
-from ira.agent import Agent
 from ira.buffers import ActionBuffer, ReplayBuffer
 from ira.evaluation import evaluate, value_gap
 from ira.logger import Clock, Logger
@@ -73,7 +72,7 @@ class Trainer:
         self.eval_env = envs.make(env_cfg, seed + EVAL_SEED_OFFSET)
         self._build_learner(self.env.obs_dim, self.env.act_dim)
         # A learner that adapts while it acts (ALH's hypothesis) is told every transition.
-        self._observes = hasattr(self.agent, "observe")
+        self._observes = self.agent.adapts
         self.rng = np.random.default_rng(seed + 3)  # random start actions and exploration
         self.state = RunState()
         self._obs: np.ndarray | None = None  # None: the next step starts with a reset
@@ -86,26 +85,17 @@ class Trainer:
         self._last_progress = 0.0
 
     def _build_learner(self, obs_dim: int, act_dim: int) -> None:
-        """The replay buffer, IRA's action buffer and index, and the off-policy learner
-        (`Agent` for the TD3 family, `SACAgent` for SAC, `ALHAgent` for ALH;
-        `ira.ppo.PPOTrainer` and `ira.mbpo.MBPOTrainer` override it)."""
+        """The replay buffer, IRA's action buffer and index, and the off-policy learner that
+        ira/algorithms.py names for the algorithm (`ira.ppo.PPOTrainer` and
+        `ira.mbpo.MBPOTrainer` override this)."""
         config, seed, device = self.config, self.seed, self.device
         self.replay = ReplayBuffer(config.agent.replay_size, obs_dim, act_dim, seed + 2)
         self.action_buffer = index = None
         if self.spec.retrieval:
             self.action_buffer = ActionBuffer(config.ira.buffer_size, act_dim)
             index = build_index(config, self.action_buffer, device)
-        if self.spec.learner == "sac":
-            from ira.sac import SACAgent
-
-            self.agent = SACAgent(config, obs_dim, act_dim, seed, device)
-        elif self.spec.learner == "alh":
-            from ira.alh import ALHAgent
-
-            self.agent = ALHAgent(config, obs_dim, act_dim, seed, device)
-        else:
-            self.agent = Agent(config, obs_dim, act_dim, seed, device, self.action_buffer,
-                               index)
+        self.agent = algorithms.build_agent(config, obs_dim, act_dim, seed, device,
+                                            self.action_buffer, index)
 
     # ------------------------------------------------------------------ clock
     def clock(self) -> Clock:
@@ -380,18 +370,9 @@ class Trainer:
 
 
 def trainer_class(config) -> type[Trainer]:
-    """The Trainer for the config's algorithm: this module's off-policy loop, PPO's or
-    MBPO's."""
-    learner = configlib.spec_of(config).learner
-    if learner == "ppo":
-        from ira.ppo import PPOTrainer
-
-        return PPOTrainer
-    if learner == "mbpo":
-        from ira.mbpo import MBPOTrainer
-
-        return MBPOTrainer
-    return Trainer
+    """The Trainer for the config's algorithm (ira/algorithms.py: this module's off-policy
+    loop, PPO's or MBPO's)."""
+    return algorithms.trainer_class(config)
 
 
 def write_json(path: str, data: Any) -> None:

@@ -291,9 +291,8 @@ def _check_seam(lib: ctypes.CDLL) -> None:
 
 
 def _is_sac(agent) -> bool:
-    from ira.sac import SACAgent  # here: ira.sac imports this module
-
-    return isinstance(agent, SACAgent)
+    """The agent's update runs on the kernel's SAC entry point (`Learner.native_kernel`)."""
+    return agent.native_kernel == "sac"
 
 
 def unsupported(agent) -> str | None:

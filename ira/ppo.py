@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from ira import faults, losses
+from ira.algorithms import LearnerDefaults
 from ira.loop import Trainer
 from ira.networks import TanhMLP, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
@@ -138,8 +139,7 @@ class ActorCritic(nn.Module):
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
 
-class PPOAgent:
-    uses_retrieval = False  # the evaluation records ask
+class PPOAgent(LearnerDefaults):
     action_buffer = None
 
     def __init__(self, config, obs_dim: int, act_dim: int, seed: int,

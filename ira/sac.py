@@ -28,13 +28,14 @@ import torch
 
 from ira import losses
 from ira import native_update as nu
+from ira.algorithms import LearnerDefaults
 from ira.buffers import Batch
 from ira.networks import EnsembleCritic, SquashedGaussianActor, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
 
 
-class SACAgent:
-    uses_retrieval = False  # the evaluation records and probes ask
+class SACAgent(LearnerDefaults):
+    native_kernel = "sac"  # ira/_update.c's upd_sac_update (MBPOAgent too)
     action_buffer = None
 
     def __init__(self, config, obs_dim: int, act_dim: int, seed: int,
