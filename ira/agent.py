@@ -258,10 +258,12 @@ class Agent:
         """GAG against the policy gradient on this batch (`losses.gag_diagnostics`), and the
         target-Q gain of a_opt over pi(s): min_i Q'_i(s, a_opt) - min_i Q'_i(s, pi(s)).
         obs [B, O], pi, a_opt, dq_da [B, A], target_q [B, K] (None without ranking)."""
-        d = losses.gag_diagnostics(dq_da, pi, a_opt, gag_weight, q_weight, self.gag_reduction)
-        m = {"ira/gag_grad_ratio": d["grad_ratio"], "ira/gag_cosine": d["cosine"],
-             "ira/gag_weight": torch.as_tensor(gag_weight, dtype=torch.float32).detach(),
+        m = {"ira/gag_weight": torch.as_tensor(gag_weight, dtype=torch.float32).detach(),
              "ira/q_weight": torch.as_tensor(q_weight, dtype=torch.float32).detach()}
+        if float(gag_weight) != 0.0:  # without GAG's pull its ratio and cosine are undefined
+            d = losses.gag_diagnostics(dq_da, pi, a_opt, gag_weight, q_weight,
+                                       self.gag_reduction)
+            m.update({"ira/gag_grad_ratio": d["grad_ratio"], "ira/gag_cosine": d["cosine"]})
         if target_q is not None:
             q_pi = self.critic_target(obs, pi).min(dim=0).values
             m["ira/opt_gain"] = (target_q.max(dim=1).values - q_pi).mean()

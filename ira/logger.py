@@ -265,17 +265,10 @@ class ConsoleSink(Sink):
         self.advance(clock.step)
         if "eval/return" in values:
             self.last_eval = values["eval/return"]
-            self.text(clock, f"eval at step {clock.step} (frame {clock.frame}): return "
-                      f"{values['eval/return']:.1f} +- {values.get('eval/return_std', 0):.1f}")
-        elif self.every and clock.step // self.every != self._last_print // self.every and \
-                ("train/critic_loss" in values or "train/value_loss" in values):  # PPO's
+            self.text(clock, eval_line(clock, values))
+        elif summary_due(self.every, clock.step, self._last_print, values):
             self._last_print = clock.step
-            shown = {k.split("/", 1)[1]: v for k, v in values.items()
-                     if k in ("train/critic_loss", "train/actor_loss", "train/q1",
-                              "train/episode_return", "train/alpha", "train/value_loss",
-                              "train/policy_loss", "train/approx_kl")}
-            self.text(clock, f"step {clock.step}: " +
-                      ", ".join(f"{k} {v:.3g}" for k, v in shown.items()))
+            self.text(clock, summary_line(clock, values))
 
     def text(self, clock: Clock, message: str) -> None:
         if self.bar is not None:
@@ -286,6 +279,28 @@ class ConsoleSink(Sink):
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+SUMMARY_KEYS = ("train/critic_loss", "train/actor_loss", "train/q1", "train/episode_return",
+                "train/alpha", "train/value_loss", "train/policy_loss", "train/approx_kl")
+
+
+def eval_line(clock: Clock, values: dict[str, float]) -> str:
+    """The console's line for an evaluation row (also in the Rerun log)."""
+    return (f"eval at step {clock.step} (frame {clock.frame}): return "
+            f"{values['eval/return']:.1f} +- {values.get('eval/return_std', 0):.1f}")
+
+
+def summary_due(every: int, step: int, last: int, values: dict[str, float]) -> bool:
+    """Whether a training row gets the console's summary line: the first learner row
+    (PPO's too) in each `every` steps after the one at step `last`."""
+    return bool(every) and step // every != last // every and \
+        ("train/critic_loss" in values or "train/value_loss" in values)
+
+
+def summary_line(clock: Clock, values: dict[str, float]) -> str:
+    shown = {k.split("/", 1)[1]: v for k, v in values.items() if k in SUMMARY_KEYS}
+    return f"step {clock.step}: " + ", ".join(f"{k} {v:.3g}" for k, v in shown.items())
 
 
 def _duration(seconds: float) -> str:

@@ -129,6 +129,19 @@ def blueprint_rows(path):
     return out
 
 
+def read_focus_half(path) -> float:
+    """The half-size of the box world/focus spans (its two static points)."""
+    from rerun.chunk import RrdReader
+
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path == "/world/focus" and chunk.is_static:
+            d = chunk.to_record_batch().to_pydict()
+            if "Points3D:positions" in d:
+                pts = np.array(d["Points3D:positions"][-1])
+                return float(np.abs(pts).max())
+    raise AssertionError(f"{path}: no world/focus points")
+
+
 def clear_frames(paths, entity):
     """The frames at which `entity` was cleared, over segment files."""
     from rerun.chunk import RrdReader
@@ -177,16 +190,18 @@ def test_rerun_segments_read_back(run):
     assert timelines["/train/critic_loss"] >= {"step", "frame", "update"}
     assert rows["/train/episode_return"] == 200 // EPISODE
     ep = "/eval/episode_0"
-    for name in ("reward", "discount", "mc_return", "q/q1", "q/q2", "q/min", "action", "obs",
-                 "neighbours/distance", "neighbours/target_q", "neighbours/opt"):
+    for name in ("reward", "discount", "mc_return", "q/q1", "q/q2", "q/min", "action/a0",
+                 "obs", "neighbours/distance", "neighbours/target_q", "neighbours/opt"):
         assert rows[f"{ep}/{name}"] == 2 * EPISODE, name
-    assert rows[f"{ep}/camera"] == (0 if no_render else (EPISODE + 1) // 2)
+    # The rendered evaluation's frames, and one placeholder at the unrendered one's start.
+    assert rows[f"{ep}/camera"] == (0 if no_render else (EPISODE + 1) // 2 + 1)
     # The 3D scene: static geoms once per segment, a pose per moving body and step, and
     # world/focus (what the 3D view follows) at the cart's position.
     assert rows["/world/cart"] == 2 * EPISODE and rows["/world/pole_1"] == 2 * EPISODE
     assert rows["/world/focus"] == 2 * EPISODE
     static = read_rrd(segs, static=True)[0]
-    assert static["/world/floor"] >= 2 and static["/world/cart/cart"] >= 2
+    assert static["/world/rail1"] >= 2 and static["/world/cart/cart"] >= 2
+    assert "/world/floor" not in static  # 8 m: too large to frame (framing.STATIC_MAX_EXTENT)
     # A Clear one frame before each episode: no plot line joins two evaluations' episodes.
     assert rows[ep] == 2
     assert clear_frames(segs, ep) == [c.frame - 1 for c, _ in capture.episodes]
@@ -199,10 +214,13 @@ def test_rerun_segments_read_back(run):
 
 
 def test_blueprint_opens_on_the_whole_run(run):
-    """What the viewer shows on open: every plot over the whole timeline (not Rerun's
-    cursor +- window), the time cursor following the latest data, the 3D eye tracking the
-    body, the probe log in a panel."""
-    workdir, _, _ = run
+    """What the viewer shows on open: every training plot over the whole timeline (not
+    Rerun's cursor +- window), the evaluation plots over one episode's worth of frames
+    around the cursor, the time cursor following the latest data, the 3D eye tracking the
+    body from the distance its tracked box asks for, the probe log in a panel."""
+    from ira.sinks import framing
+
+    workdir, capture, _ = run
     rows = blueprint_rows(segments(workdir)[0][1])
     comps = {}
     for path, c in rows:
@@ -219,8 +237,13 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert not names & {"ALH: hypothesis model", "MBPO: rollouts",
                         "Policy: entropy and temperature"}
     assert len(plots) == 8 + 3 + 4
+    episode_frames = EPISODE * capture.episodes[0][1].frames_per_step
     for p in plots:
-        assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
+        scoped = comps[p]["ViewBlueprint:display_name"][0] in {"Reward", "Q vs MC return",
+                                                                "Action a0"}
+        want = {"start": -episode_frames, "end": episode_frames} if scoped else \
+            {"start": None, "end": None}
+        assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [want]
         legend = comps[f"{p}/PlotLegend"]  # in a corner the data leaves free, or hidden
         assert "PlotLegend:corner" in legend or legend["PlotLegend:visible"] == [False]
     assert comps["/time_panel"]["TimePanelBlueprint:play_state"] == [3]  # Following
@@ -228,7 +251,10 @@ def test_blueprint_opens_on_the_whole_run(run):
     (view3d,) = [p for p, k in kind.items() if k == "3D"]
     eye = comps[f"{view3d}/EyeControls3D"]
     assert eye["EyeControls3D:tracking_entity"] == ["/world/focus"]
-    assert eye["EyeControls3D:look_target"][0] != eye["EyeControls3D:position"][0]
+    target, position = (np.array(eye[f"EyeControls3D:{k}"][0]) for k in ("look_target",
+                                                                         "position"))
+    focus = read_focus_half(segments(workdir)[0][1])
+    assert np.linalg.norm(position - target) == pytest.approx(framing.eye_distance(focus))
     logs = {comps[p]["ViewBlueprint:space_origin"][0] for p, k in kind.items() if k == "TextLog"}
     assert logs == {"/log", "/probes/log"}
 
@@ -296,7 +322,7 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
         assert any(name == "p0: neighbour distances" for name, _ in views)
         assert logs == {"/log", "/probes/log"} and "/probes/log" in entities
     elif algorithm != "ppo":  # pi and Q at the probe states
-        assert any(name == "p1: Q(s, pi(s)), one line per critic" for name, _ in views)
+        assert any(name == "p1: Q(s, pi(s)) per critic" for name, _ in views)
     else:  # PPO keeps no replay buffer to draw probe states from
         assert not any(name.startswith("p0:") for name, _ in views)
     if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log

@@ -56,7 +56,8 @@ def build(config, workdir: str, seed: int, start_step: int = 0):
         props["app"] = app_id
         layout = Layout.of(config, s.probes.num if hooks.wants_probes else 0)
         sinks.append(RerunSink(workdir, app_id, s.render.jpeg_quality, layout, scene_source=hooks,
-                               properties=props))
+                               properties=props, render=s.render if s.wants_images else None,
+                               console_every=s.console_every))
     if s.mcap:
         from ira.sinks.mcap_sink import McapSink
 

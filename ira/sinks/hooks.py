@@ -38,6 +38,7 @@ class EvalHooks:
         self.schedule = FrameSchedule(settings.render)
         self.control_timestep: float | None = None  # seconds per simulator frame
         self.scene: Scene | None = None
+        self.episode_frames: int | None = None  # an evaluation episode's frames at most
         self.probe_obs: np.ndarray | None = None  # [P, O] float32, drawn once per run
 
     @property
@@ -52,6 +53,8 @@ class EvalHooks:
         env = trainer.eval_env
         if self.control_timestep is None:
             self.control_timestep = control_timestep(env)
+            steps = episode_steps(env)
+            self.episode_frames = None if steps is None else steps * env.action_repeat
         if self.scene is None and self.wants_poses:
             self.scene = Scene.from_model(env.physics.model)
         return self.settings.record_episodes

@@ -44,6 +44,7 @@ os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=off,"
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
+from ira import logger as logger_lib  # noqa: E402
 from ira.logger import Clock, EpisodeRecord, Sink  # noqa: E402
 from ira.sinks import scene as scene_lib  # noqa: E402
 
@@ -220,9 +221,56 @@ class Layout:
         return "best_of_k" in self.tags
 
 
-# Eye of the 3D view: orbiting world/focus (the torso) from the side, slightly above.
+# Eye of the 3D view: orbiting world/focus (the torso) from the side, slightly above; its
+# distance is the body's (`View`, `ira/sinks/framing.py`).
 EYE_OFFSET = np.array([1.0, -4.0, 1.0])
 EYE_TARGET = np.array([0.0, 0.0, 0.5])
+ACTION_PANELS = 4  # the Evaluation tab's action plots at most
+LEGEND_MAX = 3  # series per plot whose legend fits beside the data
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    """What the Evaluation tab's layout needs from the episodes: the 3D eye (target and
+    distance along EYE_OFFSET), the tracked box's half-size around world/focus, the length
+    of an evaluation episode in frames (the per-step plots show one episode's worth around
+    the time cursor) and the number of action dimensions (its plots). Known from the run's
+    first recorded episode; `View()` before that."""
+
+    target: tuple[float, float, float] = tuple(EYE_TARGET)
+    distance: float = float(np.linalg.norm(EYE_OFFSET))
+    half: float = 1.0
+    episode_frames: int | None = None
+    action_dims: int | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.asarray(self.target) + self.distance * EYE_OFFSET / np.linalg.norm(EYE_OFFSET)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> View:
+        if not d:
+            return cls()
+        return cls(tuple(d["target"]), float(d["distance"]), float(d["half"]),
+                   d.get("episode_frames"), d.get("action_dims"))
+
+
+def action_groups(dims: int | None) -> list[tuple[int, int]]:
+    """[start, stop) of the action dimensions in each action plot: one plot for up to
+    LEGEND_MAX dimensions, at most ACTION_PANELS plots."""
+    if not dims:
+        return [(0, 0)]
+    n = min(ACTION_PANELS, -(-dims // LEGEND_MAX))
+    per = -(-dims // n)
+    return [(a, min(a + per, dims)) for a in range(0, dims, per)]
+
+
+def action_path(group: tuple[int, int]) -> str:
+    a, b = group
+    return f"action/a{a}" if b - a == 1 else f"action/a{a}-a{b - 1}"
 
 
 def _whole_timeline() -> rrb.TimeAxis:
@@ -231,14 +279,25 @@ def _whole_timeline() -> rrb.TimeAxis:
                                                 end=rrb.TimeRangeBoundary.infinite()))
 
 
-def _plot_view(plot: Plot, tags: frozenset[str] = frozenset()) -> rrb.TimeSeriesView:
+def _episode_window(frames: int | None) -> rrb.TimeAxis:
+    """An x axis over one episode's worth of frames on either side of the time cursor:
+    the evaluation at the cursor, whole, and no other (evaluations lie further apart)."""
+    if not frames:
+        return _whole_timeline()
+    return rrb.TimeAxis(view_range=rr.TimeRange(
+        start=rrb.TimeRangeBoundary.cursor_relative(seq=-frames),
+        end=rrb.TimeRangeBoundary.cursor_relative(seq=frames)))
+
+
+def _plot_view(plot: Plot, tags: frozenset[str] = frozenset(),
+               axis: rrb.TimeAxis | None = None) -> rrb.TimeSeriesView:
     contents = [f"/{path}" for path, _ in plot.series]
     if plot.extra:
         contents.append(f"/{plot.extra}**")
         contents += [f"- /{path}" for other in TRAINING + EVALUATION if other is not plot
                      for path, _ in other.series if path.startswith(plot.extra)]
     return rrb.TimeSeriesView(name=plot.title(tags), contents=contents,
-                              axis_x=_whole_timeline(),
+                              axis_x=axis or _whole_timeline(),
                               plot_legend=rrb.PlotLegend(corner=plot.legend))
 
 
@@ -249,10 +308,10 @@ def _probe_column(j: int, layout: Layout) -> rrb.Vertical:
     hidden = rrb.PlotLegend(visible=False)
     if "retrieval" not in layout.tags:
         return rrb.Vertical(
-            rrb.TimeSeriesView(name=f"p{j}: pi(s); colour = action dim",
+            rrb.TimeSeriesView(name=f"p{j}: pi(s) per action dim",
                                contents=[f"{p}/action/**"], axis_x=_whole_timeline(),
                                plot_legend=hidden),
-            rrb.TimeSeriesView(name=f"p{j}: Q(s, pi(s)), one line per critic",
+            rrb.TimeSeriesView(name=f"p{j}: Q(s, pi(s)) per critic",
                                contents=[f"{p}/q_pi"], axis_x=_whole_timeline(),
                                plot_legend=hidden))
     views = [rrb.BarChartView(name=f"p{j}: neighbour distances",
@@ -260,37 +319,52 @@ def _probe_column(j: int, layout: Layout) -> rrb.Vertical:
     if layout.ranks:
         views.append(rrb.BarChartView(name=f"p{j}: neighbour target-Q",
                                       origin=f"{p}/neighbours/target_q", plot_legend=hidden))
-    label = "a_opt, a_sub" if layout.ranks else "the nearest neighbour"
-    views.append(rrb.TimeSeriesView(name=f"p{j}: pi (wide) vs {label}; colour = action dim",
+    label = "a_opt, a_sub (thin)" if layout.ranks else "nearest (thin)"
+    views.append(rrb.TimeSeriesView(name=f"p{j}: pi (thick), {label}",
                                     contents=[f"{p}/action/**"], axis_x=_whole_timeline(),
                                     plot_legend=hidden))
     return rrb.Vertical(*views)
 
 
-def blueprint(layout: Layout, active_tab: int | None = None) -> rrb.Blueprint:
+def blueprint(layout: Layout, active_tab: int | None = None,
+              view: View | None = None) -> rrb.Blueprint:
     """The default layout: training curves, the evaluation rollout, the retrieval probes,
     the log (a replayed episode: the rollout and the log); only the views that the run's
     algorithm fills (`Layout`); `active_tab` opens another tab than the first.
 
-    Every plot spans the whole timeline, the time panel follows the latest data (the file
-    opens at its end, not at frame 0 playing), and the 3D view orbits the tracked body."""
+    The training plots span the whole timeline, the evaluation plots one episode's worth
+    of frames on either side of the time cursor (`View.episode_frames`), the time panel
+    follows the latest data (the file opens at its end, not at frame 0 playing), and the
+    3D view tracks the body from the distance that frames it (`View`, `framing.py`)."""
+    view = view or View()
     scene = rrb.Spatial3DView(
-        name="Scene (physics)", origin="/world",
-        eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=EYE_TARGET +
-                                       EYE_OFFSET, look_target=EYE_TARGET,
+        name="Scene (physics; the grid is the floor, 0.5 m)", origin="/world",
+        eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=view.position,
+                                       look_target=np.asarray(view.target),
                                        eye_up=[0.0, 0.0, 1.0],
                                        tracking_entity=f"/world/{scene_lib.FOCUS}"),
-        line_grid=rrb.LineGrid3D(visible=True, spacing=0.5, color=[90, 90, 90, 110]),
+        line_grid=rrb.LineGrid3D(visible=True, spacing=0.5, color=[90, 90, 90, 110],
+                                 plane=rr.components.Plane3D.XY),
         background=[205, 210, 218])
+    window = _episode_window(view.episode_frames)
+    actions = []
+    for group in action_groups(view.action_dims):
+        a, b = group
+        label = "Action" if view.action_dims is None else (
+            f"Action a{a}" if b - a == 1 else f"Action a{a}..a{b - 1}")
+        contents = [f"/{EPISODE}/action/**"] if view.action_dims is None else \
+            [f"/{EPISODE}/{action_path(group)}"]
+        actions.append(rrb.TimeSeriesView(
+            name=label, contents=contents, axis_x=window,
+            plot_legend=rrb.PlotLegend(corner="LeftBottom",
+                                       visible=view.action_dims is not None and
+                                       b - a <= LEGEND_MAX)))
+    camera = rrb.Spatial2DView(name="Camera (labelled with its evaluation's step)",
+                               origin=f"/{EPISODE}/camera")
     evaluation = rrb.Horizontal(
         scene,
-        rrb.Vertical(
-            rrb.Spatial2DView(name="Camera", origin=f"/{EPISODE}/camera"),
-            *[_plot_view(p) for p in EVALUATION],
-            rrb.TimeSeriesView(name="Action", contents=[f"/{EPISODE}/action"],
-                               axis_x=_whole_timeline(),
-                               plot_legend=rrb.PlotLegend(corner="LeftBottom")),
-            row_shares=[3, 2, 2, 2]),
+        rrb.Vertical(camera, *[_plot_view(p, axis=window) for p in EVALUATION], *actions,
+                     row_shares=[3, 2, 2] + [2 if len(actions) == 1 else 1.5] * len(actions)),
         column_shares=[3, 2], name="Evaluation")
     tabs = []
     if not layout.episode:
@@ -335,15 +409,53 @@ def series_styles(values_by_path: dict[str, int]) -> dict[str, tuple[list, list[
     return out
 
 
+_ACTION_GROUP = re.compile(r"/action/a(\d+)(?:-a(\d+))?$")
+DISTANCE_COLOUR, TARGET_Q_COLOUR = PALETTE[0], PALETTE[2]  # the probes' bar charts
+
+
+def _action_styles(path: str) -> tuple[list, list[str]] | None:
+    """An action group's series (`action_path`): each dimension's own colour and name."""
+    m = _ACTION_GROUP.search(path)
+    if not m:
+        return None
+    a = int(m.group(1))
+    b = int(m.group(2)) if m.group(2) else a
+    return [PALETTE[d % len(PALETTE)] for d in range(a, b + 1)], [f"a{d}" for d in
+                                                                  range(a, b + 1)]
+
+
+def label_frame(image: np.ndarray, text: str) -> np.ndarray:
+    """A copy of [H, W, 3] uint8 `image` with `text` on a dark band along its top."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    img = Image.fromarray(image)
+    draw = ImageDraw.Draw(img)
+    size = max(10, img.height // 24)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: the fixed bitmap font
+        font = ImageFont.load_default()
+    draw.rectangle([0, 0, img.width, size + 6], fill=(20, 20, 20))
+    draw.text((4, 2), text, fill=(255, 255, 255), font=font)
+    return np.asarray(img)
+
+
+def placeholder_frame(height: int, width: int, text: str) -> np.ndarray:
+    """A grey frame that says why there is no picture."""
+    return label_frame(np.full((height, width, 3), 128, np.uint8), text)
+
+
 class RerunSink(Sink):
     def __init__(self, workdir: str, app_id: str, jpeg_quality: int, layout: Layout,
                  scene_source=None, properties: dict[str, str] | None = None,
-                 single_file: str | None = None):
+                 single_file: str | None = None, render=None, console_every: int = 0):
         """layout: what the run logs (`Layout.of(config, probes)`), for the default layout;
         scene_source: an object whose `.scene` (a `Scene` or None) describes the model, or
         whose `.primitives` (a list of `scene.Primitive`) are drawn instead (replays);
         single_file: write exactly this .rrd, a replayed episode, instead of the workdir's
-        segments (tools)."""
+        segments (tools); render: the run's `RenderSettings` when it renders frames (an
+        evaluation without frames then shows a placeholder saying so); console_every: the
+        console's summary-line cadence, whose lines the Log tab repeats."""
         self.workdir = workdir
         self.single_file = single_file
         self.app_id = app_id
@@ -351,14 +463,19 @@ class RerunSink(Sink):
         self.layout = dataclasses.replace(layout, episode=True) if single_file else layout
         self.scene_source = scene_source
         self.properties = properties or {}
+        self.render = render if render is not None and render.enabled else None
+        self.console_every = console_every
         existing = segments(workdir) if single_file is None else []
         self.segment = existing[-1][0] + 1 if existing else 0
         self.recording_id = uuid.uuid4().hex
         self.rec: rr.RecordingStream | None = None
+        self.view: View | None = None  # known from the run's first recorded episode
         self._scene_logged = False
         self._styled: set[str] = set()  # entity paths whose series style this segment has
         self._pending: dict[str, list[tuple]] = {}  # scalar key -> [(step, frame, update, v)]
+        self._pending_text: list[tuple[Clock, str]] = []
         self._pending_rows = 0
+        self._last_line = -1  # the step of the last repeated console summary line
         self.max_pending = 2048  # buffered values before they are sent regardless
 
     @property
@@ -367,6 +484,7 @@ class RerunSink(Sink):
 
     # ------------------------------------------------------------------ segments
     def _stream(self) -> rr.RecordingStream:
+        """The open segment; a new one starts with the one copy of the layout it holds."""
         if self.rec is None:
             rec = rr.RecordingStream(self.app_id, recording_id=self.recording_id)
             with self._writing():
@@ -392,7 +510,12 @@ class RerunSink(Sink):
         if not new:
             return
         rec = self._stream()
-        for path, (colors, names) in series_styles(new).items():
+        styles = series_styles(new)
+        for path in new:
+            action = _action_styles(path)
+            if action is not None:
+                styles[path] = action
+        for path, (colors, names) in styles.items():
             rec.log(path, rr.SeriesLines(colors=colors, names=names,
                                          widths=None if widths is None else
                                          [widths] * len(colors)), static=True)
@@ -418,34 +541,49 @@ class RerunSink(Sink):
         if self.rec is not None:
             self.close()
             self.segment += 1
-        return {"segment": self.segment, "recording_id": self.recording_id}
+        return {"segment": self.segment, "recording_id": self.recording_id,
+                "view": None if self.view is None else self.view.to_dict()}
 
     def truncate(self, position: dict[str, Any]) -> None:
         """Drops the segments written after the checkpoint; continues its recording id."""
-        self._pending, self._pending_rows = {}, 0
+        self._pending, self._pending_text, self._pending_rows = {}, [], 0
         self.close()
         for index, path in segments(self.workdir):
             if index >= position["segment"]:
                 os.remove(path)
         self.segment = int(position["segment"])
         self.recording_id = position["recording_id"]
+        if position.get("view"):
+            self.view = View.from_dict(position["view"])
 
     # ------------------------------------------------------------------ hooks
     def scalars(self, clock: Clock, values: dict[str, float]) -> None:
         """Buffered, and sent per key as one column at each evaluation, flush and close:
-        one chunk per key per evaluation instead of one per row (a chunk costs ~2 KB)."""
-        if "train/actor_loss" in values and "train/gag_loss" in values:
+        one chunk per key per evaluation instead of one per row (a chunk costs ~2 KB).
+        Until the run's first recorded episode nothing is written: the segment's layout
+        (its first bytes) needs the episode (`View`). The console's summary lines go to
+        the log too."""
+        if "train/actor_loss" in values and "train/gag_loss" in values and \
+                values.get("train/mu", 1.0) != 0:  # mu = 0: -Q is the actor loss itself
             values = {**values, "train/actor_q_loss":
                       values["train/actor_loss"] - values["train/gag_loss"]}
         row = (clock.step, clock.frame, clock.update)
         for key, value in values.items():
             self._pending.setdefault(key, []).append((*row, value))
         self._pending_rows += len(values)
-        if self._pending_rows >= self.max_pending:
+        line = None
+        if "eval/return" in values:
+            line = logger_lib.eval_line(clock, values)
+        elif logger_lib.summary_due(self.console_every, clock.step, self._last_line, values):
+            self._last_line = clock.step
+            line = logger_lib.summary_line(clock, values)
+        if line is not None:
+            self._pending_text.append((clock, line))
+        if self._pending_rows >= self.max_pending and (self.rec is not None or self.view):
             self._send_pending()
 
     def _send_pending(self) -> None:
-        if not self._pending:
+        if not self._pending and not self._pending_text:
             return
         rec = self._stream()
         self._style(dict.fromkeys(self._pending, 1))
@@ -455,15 +593,55 @@ class RerunSink(Sink):
                 rr.TimeColumn(name, sequence=a[:, i].astype(np.int64))
                 for i, name in enumerate(("step", "frame", "update"))],
                 columns=rr.Scalars.columns(scalars=a[:, 3]))
+        text, self._pending_text = self._pending_text, []
+        for clock, message in text:
+            self._at(clock).log("log", rr.TextLog(message))
         self._pending, self._pending_rows = {}, 0
 
     def text(self, clock: Clock, message: str) -> None:
+        if self.rec is None:  # written with the segment's first rows
+            self._pending_text.append((clock, message))
+            return
         self._at(clock).log("log", rr.TextLog(message))
+
+    def _learn_view(self, record: EpisodeRecord) -> None:
+        """The run's `View`, from its first recorded episode (kept across segments and, in
+        the checkpoint, across resumes)."""
+        if self.view is not None:
+            return
+        from ira.sinks import framing
+
+        frames = getattr(self.scene_source, "episode_frames", None) or \
+            record.length * record.frames_per_step
+        prims, names, focus = self._scene_parts()
+        view = View(episode_frames=int(frames), action_dims=int(record.action.shape[1]))
+        if prims is not None and record.body_pos is not None and focus is not None:
+            points = framing.world_points(prims, names, record.body_pos, record.body_quat)
+            track = record.body_pos[:, focus].astype(np.float64)
+            half = framing.reach(points, track)
+            view = dataclasses.replace(
+                view, target=tuple(float(v) for v in track[0]), half=half,
+                distance=framing.eye_distance(half))
+        self.view = view
+
+    def _scene_parts(self):
+        """(primitives, body names (column b of body_pos is names[b]), focus column) of the
+        3D scene, or Nones without one."""
+        scene = getattr(self.scene_source, "scene", None)
+        replay = getattr(self.scene_source, "primitives", None)  # a replayed MCAP scene
+        if scene is not None:
+            return scene.primitives(), scene.body_names, scene.focus if scene.focus else None
+        if replay is not None:
+            names = self.scene_source.body_names
+            focus = self.scene_source.focus
+            return replay, names, names.index(focus) if focus in names else None
+        return None, None, None
 
     def episode(self, clock: Clock, record: EpisodeRecord) -> None:
         """The episode's per-step series on the frame timeline, from the evaluation's frame
         on. A recursive Clear one frame before it ends the previous evaluation's lines, so
         plots over the whole run draw no line across the gap between two evaluations."""
+        self._learn_view(record)
         self._send_pending()
         rec = self._at(clock)
         T, fps = record.length, record.frames_per_step
@@ -494,7 +672,9 @@ class RerunSink(Sink):
         for e in range(record.q.shape[1]):
             series(f"q/q{e + 1}", record.q[:, e])
         series("q/min", record.q.min(axis=1))
-        series("action", record.action)
+        for a, b in action_groups(record.action.shape[1]):
+            group = record.action[:, a:b]
+            series(action_path((a, b)), group[:, 0] if b - a == 1 else group)
         series("obs", record.obs)
         if record.distances is not None:
             series("neighbours/distance", record.distances)
@@ -504,50 +684,68 @@ class RerunSink(Sink):
             opt, sub = opt_sub(record.neighbour_q)
             series("neighbours/target_q", record.neighbour_q)
             series("neighbours/opt", opt)
-            series("neighbours/sub", sub)
+            if record.neighbour_q.shape[1] > 1:  # a_sub is undefined with one neighbour
+                series("neighbours/sub", sub)
         self._style(series_values)
-        if record.images:
-            t = np.array([i for i, _ in record.images])
-            blobs = [encode_jpeg(img, self.jpeg_quality) for _, img in record.images]
-            rec.send_columns(f"{prefix}/camera", indexes=times(t),
-                             columns=rr.EncodedImage.columns(blob=blobs,
-                                                             media_type=["image/jpeg"] * len(t)))
+        if record.index == 0:
+            self._log_camera(rec, record, times, clock)
         if record.index == 0 and record.body_pos is not None:
             self._log_scene(rec, steps, record)
         with self._writing():
             rec.flush()  # a crash loses at most the evaluation in flight
 
+    def _log_camera(self, rec, record: EpisodeRecord, times, clock: Clock) -> None:
+        """The frames, each labelled with its evaluation's step and episode step; an
+        evaluation that was not rendered gets a placeholder at its first frame saying so,
+        so the panel never shows another evaluation's picture."""
+        if record.images:
+            t = np.array([i for i, _ in record.images])
+            blobs = [encode_jpeg(label_frame(img, f"eval at step {clock.step}, t = {i}"),
+                                 self.jpeg_quality) for i, img in record.images]
+        elif self.render is not None:
+            t = np.array([0])
+            blobs = [encode_jpeg(placeholder_frame(
+                self.render.height, self.render.width,
+                f"eval at step {clock.step}: not rendered (render.every_evals = "
+                f"{self.render.every_evals})"), self.jpeg_quality)]
+        else:
+            return
+        rec.send_columns(f"eval/episode_{record.index}/camera", indexes=times(t),
+                         columns=rr.EncodedImage.columns(blob=blobs,
+                                                         media_type=["image/jpeg"] * len(t)))
+
     def _log_scene(self, rec, steps: list, record: EpisodeRecord) -> None:
-        """The shapes once per segment, then the poses. After the segment's first poses the
-        blueprint goes out again: the viewer resolves the 3D eye's tracked entity when the
-        view first appears, and a blueprint read before any world/focus data (the one at the
-        top of the file) leaves the eye on its automatic framing of the 200 m floor."""
+        """The shapes once per segment (but the floors: `framing.drawn`), with world/focus
+        spanning the body's reach, then the poses."""
+        from ira.sinks import framing
+
         first = not self._scene_logged
         scene = getattr(self.scene_source, "scene", None)
         replay = getattr(self.scene_source, "primitives", None)  # a replayed MCAP scene
+        half = self.view.half if self.view is not None else 1.0
         if scene is not None:
             if first:
-                scene.log_static(rec)
+                scene_lib.log_primitives(rec, framing.drawn(scene.primitives()), half)
             scene.log_poses(rec, steps, record.body_pos, record.body_quat)
         elif replay is not None:
             if first:
-                scene_lib.log_primitives(rec, replay)
+                scene_lib.log_primitives(rec, framing.drawn(replay), half)
             names = self.scene_source.body_names  # column b of body_pos is body_names[b]
             scene_lib.log_poses(rec, steps, {n: b for b, n in enumerate(names) if b},
                                 record.body_pos, record.body_quat, self.scene_source.focus)
         else:
             return
         self._scene_logged = True
-        if first:
-            rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
 
     def _blueprint(self) -> rrb.Blueprint:
-        return blueprint(self.layout)
+        return blueprint(self.layout, view=self.view)
 
     def probe(self, clock: Clock, data: dict[str, Any]) -> None:
         """data: pi [P, A], q_pi [P, E], and when the algorithm retrieves: distances [P, K],
         a_opt [P, A], and for K > 1 target_q [P, K], opt [P], sub [P], a_sub [P, A].
-        pi, a_opt and a_sub share a colour per action dimension; pi is drawn widest."""
+        pi, a_opt and a_sub share a colour per action dimension; pi is drawn widest. The
+        probe log gets one row per probe."""
+        self._send_pending()
         rec = self._at(clock)
         lines = []
         A = data["pi"].shape[1]
@@ -558,13 +756,15 @@ class RerunSink(Sink):
             rec.log(f"{p}/q_pi", rr.Scalars(data["q_pi"][j]))
             if "distances" not in data:
                 continue
-            rec.log(f"{p}/neighbours/distance", rr.BarChart(data["distances"][j]))
+            rec.log(f"{p}/neighbours/distance", rr.BarChart(data["distances"][j],
+                                                            color=DISTANCE_COLOUR))
             self._style({f"{p}/action/a_opt": A}, widths=1.5)
             rec.log(f"{p}/action/a_opt", rr.Scalars(data["a_opt"][j]))
             line = f"p{j}: pi={np.round(data['pi'][j].astype(np.float64), 3).tolist()}"
             if "target_q" in data:
                 opt, sub = int(data["opt"][j]), int(data["sub"][j])
-                rec.log(f"{p}/neighbours/target_q", rr.BarChart(data["target_q"][j]))
+                rec.log(f"{p}/neighbours/target_q", rr.BarChart(data["target_q"][j],
+                                                                color=TARGET_Q_COLOUR))
                 self._style({f"{p}/action/a_sub": A}, widths=0.75)
                 rec.log(f"{p}/action/a_sub", rr.Scalars(data["a_sub"][j]))
                 rec.log(f"{p}/neighbours/opt", rr.Scalars(opt))
@@ -573,8 +773,8 @@ class RerunSink(Sink):
                          f"Q'={data['target_q'][j, opt]:.2f}), a_sub=neighbour {sub} "
                          f"(d={data['distances'][j, sub]:.3f}, Q'={data['target_q'][j, sub]:.2f})")
             lines.append(line)
-        if lines:
-            rec.log("probes/log", rr.TextLog("\n".join(lines)))
+        for line in lines:  # one row each: a view shows a multi-line row's first line only
+            rec.log("probes/log", rr.TextLog(line))
 
 
 _LOW_SPACE = 1 << 20  # bytes free below which a failed write is taken for a full disk

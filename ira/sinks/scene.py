@@ -188,9 +188,9 @@ class Scene:
                 add(g.name, MESH_P, [1, 1, 1], vertices=g.vertices, faces=g.faces)
         return out
 
-    def log_static(self, rec) -> None:
+    def log_static(self, rec, focus_half: float = 1.0) -> None:
         """Logs every primitive once, as a static shape in its body's frame."""
-        log_primitives(rec, self.primitives())
+        log_primitives(rec, self.primitives(), focus_half)
 
     def log_poses(self, rec, indexes: list, body_pos: np.ndarray, body_quat: np.ndarray) -> None:
         """Per-step world poses of the moving bodies: body_pos [T, nbody, 3], body_quat
@@ -243,13 +243,17 @@ def _geom_rgba(model, g: int) -> np.ndarray:
 # ---------------------------------------------------------------------- Rerun
 
 
-def log_primitives(rec, primitives: list[Primitive]) -> None:
+def log_primitives(rec, primitives: list[Primitive], focus_half: float = 1.0) -> None:
     """Static shapes under world/<body>/<name>, each with its pose in the body's frame, and
-    an invisible point on world/focus: the 3D eye tracks an entity by what it draws."""
+    on world/focus two invisible points `focus_half` m from it along every axis: the 3D eye
+    tracks an entity by its bounding box and stands 1.5 times its radius away
+    (`ira/sinks/framing.py`), so this box is what frames the body."""
     import rerun as rr
 
     solid = rr.components.FillMode.Solid
-    rec.log(f"world/{FOCUS}", rr.Points3D([[0.0, 0.0, 0.0]], radii=[1e-4]), static=True)
+    h = float(focus_half)
+    rec.log(f"world/{FOCUS}", rr.Points3D([[-h, -h, -h], [h, h, h]], radii=[1e-4, 1e-4],
+                                          colors=[[0, 0, 0, 0]] * 2), static=True)
     for p in primitives:
         path = f"world/{p.body}/{p.name}" if p.body != WORLD_FRAME else f"world/{p.name}"
         rec.log(path, rr.Transform3D(translation=p.pos, quaternion=xyzw(p.quat)), static=True)
