@@ -798,3 +798,104 @@ def test_rendering_and_poses_leave_the_episode_unchanged():
         env.close()
         runs.append(np.array(obs))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def blueprint_copies(path) -> int:
+    """How many copies of the layout an .rrd holds (3D views over its blueprint stores)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    n = 0
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store).to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            n += sum(1 for v in d.get("ViewBlueprint:class_identifier", []) if v == ["3D"])
+    return n
+
+
+def test_one_layout_per_segment_and_the_logs_hold_the_console_lines(run):
+    workdir, capture, _ = run
+    from rerun.chunk import RrdReader
+
+    segs = [p for _, p in segments(workdir)]
+    assert [blueprint_copies(p) for p in segs] == [1] * len(segs)
+    lines, probe_rows = [], 0
+    for path in segs:
+        for chunk in RrdReader(path).stream().to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            if chunk.entity_path == "/log":
+                lines += [t[0] for t in d["TextLog:text"]]
+            elif chunk.entity_path == "/probes/log":
+                probe_rows += len(d["TextLog:text"])
+    evals = [c for c, v in capture.rows if "eval/return" in v]
+    assert [ln for ln in lines if ln.startswith("eval at step")] == [
+        f"eval at step {c.step} (frame {c.frame}): return {v['eval/return']:.1f} +- "
+        f"{v['eval/return_std']:.1f}" for c, v in capture.rows if "eval/return" in v]
+    assert len(evals) == 2
+    assert probe_rows == 2 * 4  # one row per probe state and evaluation, not one per evaluation
+
+
+def test_the_camera_never_shows_another_evaluations_frame(run):
+    """Every evaluation's episode has a camera row at its first frame (its own frames, or a
+    placeholder where it was not rendered), each frame labelled along its top."""
+    import io
+
+    from PIL import Image
+    from rerun.chunk import RrdReader
+
+    workdir, capture, no_render = run
+    if no_render:
+        pytest.skip(no_render)
+    rows = []
+    for path in (p for _, p in segments(workdir)):
+        for chunk in RrdReader(path).stream().to_chunks():
+            if chunk.entity_path == "/eval/episode_0/camera" and not chunk.is_static:
+                d = chunk.to_record_batch().to_pydict()
+                rows += list(zip(d["frame"], d["EncodedImage:blob"]))
+    rows.sort(key=lambda r: r[0])
+    frames = [f for f, _ in rows]
+    for clock, record in capture.episodes:
+        assert clock.frame in frames  # the latest camera row in this episode is its own
+        if not record.images:
+            (blob,) = [b for f, b in rows if f == clock.frame]
+            img = np.asarray(Image.open(io.BytesIO(bytes(blob[0]))).convert("RGB"), np.float64)
+            assert np.abs(img[img.shape[0] // 2:] - 128).mean() < 3  # the grey placeholder
+    clock, record = next((c, r) for c, r in capture.episodes if r.images)
+    t, raw = record.images[0]
+    blob = next(b for f, b in rows if f == clock.frame + t * record.frames_per_step)
+    shown = np.asarray(Image.open(io.BytesIO(bytes(blob[0]))).convert("RGB"), np.float64)
+    band = max(10, raw.shape[0] // 24) + 6
+    assert np.abs(shown[:band] - raw[:band]).mean() > 20  # the label
+    assert np.abs(shown[band + 4:] - raw[band + 4:]).mean() < 8  # the picture itself
+
+
+def test_undefined_gag_series_are_not_logged_without_gag(tmp_path):
+    """mu = 0 (ira_nogag): no GAG ratio or cosine in the metrics, no -Q apart from the
+    actor loss in the recording; with mu > 0 all three are there."""
+    from ira.loop import Trainer
+
+    for algorithm, defined in (("ira_nogag", False), ("ira", True)):
+        cfg = configlib.resolve(tiny_config(algorithm, num_steps=150, eval_every=150,
+                                            log_every=10, **{
+                                                "logging.rerun.enabled": True,
+                                                "logging.probes.num": 0,
+                                                # each algorithm's own mu (tiny_config
+                                                # writes the paper's out)
+                                                "ira.mu_start": None, "ira.mu_end": None}))
+        assert (cfg.ira.mu_start > 0) == defined
+        workdir = str(tmp_path / algorithm)
+        os.makedirs(workdir)
+
+        logger, hooks = sinks.build(cfg, workdir, seed=0)
+        capture = Capture()
+        logger.sinks.append(capture)
+        trainer = Trainer(cfg, workdir, 0, "cpu", logger, hooks)
+        trainer.run()
+        trainer.close()
+        logger.close()
+        actor_rows = [v for _, v in capture.rows if "train/actor_loss" in v]
+        assert actor_rows
+        for v in actor_rows:
+            assert ("ira/gag_cosine" in v) == defined and ("ira/gag_grad_ratio" in v) == defined
+        rows = read_rrd([p for _, p in segments(workdir)])[0]
+        assert (rows["/train/actor_q_loss"] > 0) == defined

@@ -1,0 +1,134 @@
+"""Every task config's 3D scene as the Rerun sink writes it, read back: no floor-sized
+bounding box, every shape with a size, the body inside each of Rerun's eyes
+(`ira/sinks/framing.py`); and the series that are undefined for a run are not logged."""
+
+import glob
+import importlib
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ira import envs
+from ira.logger import Clock, EpisodeRecord
+from ira.sinks import framing, rerun_sink
+from ira.sinks.scene import Scene
+
+from .helpers import ROOT
+
+CONFIGS = sorted(os.path.relpath(p, ROOT) for p in
+                 glob.glob(os.path.join(ROOT, "configs", "*.py")) +
+                 glob.glob(os.path.join(ROOT, "configs", "gym", "*.py"))
+                 if os.path.basename(p) not in ("__init__.py", "base.py", "common.py"))
+STEPS = 60  # policy steps of the random episode each config is framed over
+MIN_SHARE = 0.05  # the body spans at least this share of the view (walker's floor: 0.003)
+SHAPES = {"Boxes3D:half_sizes", "Ellipsoids3D:half_sizes", "Cylinders3D:lengths",
+          "Cylinders3D:radii", "Mesh3D:vertex_positions"}
+
+
+def config_of(path: str):
+    return importlib.import_module(path[:-3].replace(os.sep, ".")).get_config()
+
+
+def random_episode(env, steps: int) -> EpisodeRecord:
+    """A uniformly random episode with the world poses the evaluation hooks record."""
+    rng = np.random.default_rng(0)
+    env.reset()
+    pos, quat, actions = [], [], []
+    for _ in range(steps):
+        data = env.physics.data
+        pos.append(data.xpos.copy())
+        quat.append(data.xquat.copy())
+        actions.append(rng.uniform(-1, 1, env.act_dim).astype(np.float32))
+        if env.step(actions[-1]).last:
+            break
+    T = len(actions)
+    return EpisodeRecord(index=0, obs=np.zeros((T, env.obs_dim), np.float32),
+                         action=np.array(actions), reward=np.zeros(T, np.float32),
+                         discount=np.ones(T, np.float32), q=np.zeros((T, 2), np.float32),
+                         mc_return=np.zeros(T, np.float32), frames_per_step=env.action_repeat,
+                         body_pos=np.array(pos, np.float32), body_quat=np.array(quat, np.float32))
+
+
+def read_static(path: str) -> dict[str, dict]:
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.is_static and chunk.entity_path.startswith("/world"):
+            out.setdefault(chunk.entity_path, {}).update(chunk.to_record_batch().to_pydict())
+    return out
+
+
+@pytest.mark.parametrize("config_path", CONFIGS)
+def test_every_task_frames_its_body(config_path, tmp_path):
+    """The sink's scene of a random episode of each task: the shapes it logs are the
+    drawn primitives (no floor), each with a non-zero size; world/focus spans the body's
+    reach; and in each of Rerun's eyes, with the blueprint's eye distance, every shape of
+    the body lies inside the view at every step and spans a visible share of it."""
+    from tests.test_sinks import blueprint_rows, read_focus_half
+
+    config = config_of(config_path)
+    env = envs.make(config.env, 0)
+    try:
+        scene = Scene.from_model(env.physics.model)
+        record = random_episode(env, STEPS)
+    finally:
+        env.close()
+    sink = rerun_sink.RerunSink(str(tmp_path), "t", 80, rerun_sink.Layout(),
+                                scene_source=SimpleNamespace(scene=scene, episode_frames=None))
+    sink.episode(Clock(0, 0, 0), record)
+    sink.close()
+    (_, path), = rerun_sink.segments(str(tmp_path))
+    static = read_static(path)
+    drawn = framing.drawn(scene.primitives())
+    shapes = {e for e, d in static.items() if SHAPES & set(d)}
+    want = {f"/world/{p.body}/{p.name}" if p.body != "world" else f"/world/{p.name}"
+            for p in drawn}
+    assert shapes == want
+    for entity in shapes:
+        for key in SHAPES & set(static[entity]):
+            values = np.array(static[entity][key][-1], np.float64)
+            assert values.size and np.all(np.abs(values).max(axis=-1) > 0), (entity, key)
+    half = read_focus_half(path)
+    assert half == pytest.approx(sink.view.half) and half >= framing.MIN_HALF
+    eye = {}
+    for entity, c in blueprint_rows(path):
+        if entity.endswith("/EyeControls3D"):
+            eye = c
+    distance = float(np.linalg.norm(np.subtract(eye["EyeControls3D:position"][0],
+                                                eye["EyeControls3D:look_target"][0])))
+    points = framing.world_points(drawn, scene.body_names, record.body_pos.astype(np.float64),
+                                  record.body_quat.astype(np.float64))
+    focus = record.body_pos[:, scene.focus].astype(np.float64)
+    direction = -rerun_sink.EYE_OFFSET
+    for name, framed in framing.check(points, focus, direction, half, distance).items():
+        assert framed.inside, f"{config_path}: the body leaves the view ({name})"
+        assert framed.min_share >= MIN_SHARE, f"{config_path}: the body is a speck ({name})"
+
+
+def test_a_floor_sized_scene_fails_the_framing_check():
+    """The check can fail: walker's 500 m floor in the scene (as before issue 43) leaves
+    the body a speck in the tracking eye, whose distance then came from the floor."""
+    env = envs.make(config_of(os.path.join("configs", "walker.py")).env, 0)
+    try:
+        scene = Scene.from_model(env.physics.model)
+        record = random_episode(env, 20)
+    finally:
+        env.close()
+    prims = scene.primitives()
+    assert len(framing.drawn(prims)) < len(prims)  # the floor is left out
+    saved = framing.STATIC_MAX_EXTENT
+    try:
+        framing.STATIC_MAX_EXTENT = np.inf
+        points = framing.world_points(prims, scene.body_names, record.body_pos,
+                                      record.body_quat)
+    finally:
+        framing.STATIC_MAX_EXTENT = saved
+    focus = record.body_pos[:, scene.focus].astype(np.float64)
+    allp = np.concatenate([points.body.reshape(-1, 3), points.static])
+    old_half = float(np.linalg.norm((allp.max(0) - allp.min(0)) / 2)) / np.sqrt(3)
+    framed = framing.check(points, focus, -rerun_sink.EYE_OFFSET, old_half,
+                           framing.eye_distance(old_half))
+    assert framed["tracking, view opened after the data"].min_share < MIN_SHARE
