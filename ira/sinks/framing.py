@@ -15,9 +15,10 @@ Rerun 0.41's 3D view places its eye in one of two ways (re_view_spatial, `eye.rs
 Either way a scene whose bounding box is the whole floor (dm_control's walker: 500 m)
 leaves the body a few pixels wide, which is what users saw (issue 43). So the Rerun scene
 leaves out static shapes larger than `STATIC_MAX_EXTENT` (the floors; the view's grid
-stands in for them), and `check` measures, for a recorded episode, the body in each of
-these eyes: whether every shape of it projects inside the view and how much of the view's
-height it fills.
+stands in for them), world/focus carries two invisible points spanning a cube of the
+body's reach (`reach`), and the blueprint's eye stands `eye_distance` of it away. `check`
+measures, for a recorded episode, the body in each of these eyes: whether every shape of
+it projects inside the view and how much of the view it spans.
 """
 
 from __future__ import annotations
