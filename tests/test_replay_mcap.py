@@ -114,7 +114,8 @@ def test_relog_into_rrd(run, capsys, tmp_path):
     assert "and the 3D scene" in text
     assert rows["/world/cart"] == rows["/world/pole_1"] == EPISODE
     assert rows["/world/focus"] == EPISODE + 1  # the poses and the tracked marker
-    assert rows["/world/cart/cart"] == 2 and rows["/world/floor"] == 2  # pose + shape
+    assert rows["/world/cart/cart"] == 2 and rows["/world/rail1"] == 2  # pose + shape
+    assert "/world/floor" not in rows  # too large to frame (framing.STATIC_MAX_EXTENT)
     # It opens on the episode: no tabs of training curves or probes it would leave empty.
     from .test_sinks import blueprint_rows
 
