@@ -129,6 +129,19 @@ def blueprint_rows(path):
     return out
 
 
+def read_focus_half(path) -> float:
+    """The half-size of the box world/focus spans (its two static points)."""
+    from rerun.chunk import RrdReader
+
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path == "/world/focus" and chunk.is_static:
+            d = chunk.to_record_batch().to_pydict()
+            if "Points3D:positions" in d:
+                pts = np.array(d["Points3D:positions"][-1])
+                return float(np.abs(pts).max())
+    raise AssertionError(f"{path}: no world/focus points")
+
+
 def clear_frames(paths, entity):
     """The frames at which `entity` was cleared, over segment files."""
     from rerun.chunk import RrdReader
@@ -177,16 +190,18 @@ def test_rerun_segments_read_back(run):
     assert timelines["/train/critic_loss"] >= {"step", "frame", "update"}
     assert rows["/train/episode_return"] == 200 // EPISODE
     ep = "/eval/episode_0"
-    for name in ("reward", "discount", "mc_return", "q/q1", "q/q2", "q/min", "action", "obs",
-                 "neighbours/distance", "neighbours/target_q", "neighbours/opt"):
+    for name in ("reward", "discount", "mc_return", "q/q1", "q/q2", "q/min", "action/a0",
+                 "obs", "neighbours/distance", "neighbours/target_q", "neighbours/opt"):
         assert rows[f"{ep}/{name}"] == 2 * EPISODE, name
-    assert rows[f"{ep}/camera"] == (0 if no_render else (EPISODE + 1) // 2)
+    # The rendered evaluation's frames, and one placeholder at the unrendered one's start.
+    assert rows[f"{ep}/camera"] == (0 if no_render else (EPISODE + 1) // 2 + 1)
     # The 3D scene: static geoms once per segment, a pose per moving body and step, and
     # world/focus (what the 3D view follows) at the cart's position.
     assert rows["/world/cart"] == 2 * EPISODE and rows["/world/pole_1"] == 2 * EPISODE
     assert rows["/world/focus"] == 2 * EPISODE
     static = read_rrd(segs, static=True)[0]
-    assert static["/world/floor"] >= 2 and static["/world/cart/cart"] >= 2
+    assert static["/world/rail1"] >= 2 and static["/world/cart/cart"] >= 2
+    assert "/world/floor" not in static  # 8 m: too large to frame (framing.STATIC_MAX_EXTENT)
     # A Clear one frame before each episode: no plot line joins two evaluations' episodes.
     assert rows[ep] == 2
     assert clear_frames(segs, ep) == [c.frame - 1 for c, _ in capture.episodes]
@@ -199,10 +214,13 @@ def test_rerun_segments_read_back(run):
 
 
 def test_blueprint_opens_on_the_whole_run(run):
-    """What the viewer shows on open: every plot over the whole timeline (not Rerun's
-    cursor +- window), the time cursor following the latest data, the 3D eye tracking the
-    body, the probe log in a panel."""
-    workdir, _, _ = run
+    """What the viewer shows on open: every training plot over the whole timeline (not
+    Rerun's cursor +- window), the evaluation plots over one episode's worth of frames
+    around the cursor, the time cursor following the latest data, the 3D eye tracking the
+    body from the distance its tracked box asks for, the probe log in a panel."""
+    from ira.sinks import framing
+
+    workdir, capture, _ = run
     rows = blueprint_rows(segments(workdir)[0][1])
     comps = {}
     for path, c in rows:
@@ -219,8 +237,13 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert not names & {"ALH: hypothesis model", "MBPO: rollouts",
                         "Policy: entropy and temperature"}
     assert len(plots) == 8 + 3 + 4
+    episode_frames = EPISODE * capture.episodes[0][1].frames_per_step
     for p in plots:
-        assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
+        scoped = comps[p]["ViewBlueprint:display_name"][0] in {"Reward", "Q vs MC return",
+                                                                "Action a0"}
+        want = {"start": -episode_frames, "end": episode_frames} if scoped else \
+            {"start": None, "end": None}
+        assert comps[f"{p}/TimeAxis"]["TimeAxis:view_range"] == [want]
         legend = comps[f"{p}/PlotLegend"]  # in a corner the data leaves free, or hidden
         assert "PlotLegend:corner" in legend or legend["PlotLegend:visible"] == [False]
     assert comps["/time_panel"]["TimePanelBlueprint:play_state"] == [3]  # Following
@@ -228,7 +251,10 @@ def test_blueprint_opens_on_the_whole_run(run):
     (view3d,) = [p for p, k in kind.items() if k == "3D"]
     eye = comps[f"{view3d}/EyeControls3D"]
     assert eye["EyeControls3D:tracking_entity"] == ["/world/focus"]
-    assert eye["EyeControls3D:look_target"][0] != eye["EyeControls3D:position"][0]
+    target, position = (np.array(eye[f"EyeControls3D:{k}"][0]) for k in ("look_target",
+                                                                         "position"))
+    focus = read_focus_half(segments(workdir)[0][1])
+    assert np.linalg.norm(position - target) == pytest.approx(framing.eye_distance(focus))
     logs = {comps[p]["ViewBlueprint:space_origin"][0] for p, k in kind.items() if k == "TextLog"}
     assert logs == {"/log", "/probes/log"}
 
@@ -296,7 +322,7 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
         assert any(name == "p0: neighbour distances" for name, _ in views)
         assert logs == {"/log", "/probes/log"} and "/probes/log" in entities
     elif algorithm != "ppo":  # pi and Q at the probe states
-        assert any(name == "p1: Q(s, pi(s)), one line per critic" for name, _ in views)
+        assert any(name == "p1: Q(s, pi(s)) per critic" for name, _ in views)
     else:  # PPO keeps no replay buffer to draw probe states from
         assert not any(name.startswith("p0:") for name, _ in views)
     if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log
@@ -772,3 +798,104 @@ def test_rendering_and_poses_leave_the_episode_unchanged():
         env.close()
         runs.append(np.array(obs))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def blueprint_copies(path) -> int:
+    """How many copies of the layout an .rrd holds (3D views over its blueprint stores)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    n = 0
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store).to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            n += sum(1 for v in d.get("ViewBlueprint:class_identifier", []) if v == ["3D"])
+    return n
+
+
+def test_one_layout_per_segment_and_the_logs_hold_the_console_lines(run):
+    workdir, capture, _ = run
+    from rerun.chunk import RrdReader
+
+    segs = [p for _, p in segments(workdir)]
+    assert [blueprint_copies(p) for p in segs] == [1] * len(segs)
+    lines, probe_rows = [], 0
+    for path in segs:
+        for chunk in RrdReader(path).stream().to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            if chunk.entity_path == "/log":
+                lines += [t[0] for t in d["TextLog:text"]]
+            elif chunk.entity_path == "/probes/log":
+                probe_rows += len(d["TextLog:text"])
+    evals = [c for c, v in capture.rows if "eval/return" in v]
+    assert [ln for ln in lines if ln.startswith("eval at step")] == [
+        f"eval at step {c.step} (frame {c.frame}): return {v['eval/return']:.1f} +- "
+        f"{v['eval/return_std']:.1f}" for c, v in capture.rows if "eval/return" in v]
+    assert len(evals) == 2
+    assert probe_rows == 2 * 4  # one row per probe state and evaluation, not one per evaluation
+
+
+def test_the_camera_never_shows_another_evaluations_frame(run):
+    """Every evaluation's episode has a camera row at its first frame (its own frames, or a
+    placeholder where it was not rendered), each frame labelled along its top."""
+    import io
+
+    from PIL import Image
+    from rerun.chunk import RrdReader
+
+    workdir, capture, no_render = run
+    if no_render:
+        pytest.skip(no_render)
+    rows = []
+    for path in (p for _, p in segments(workdir)):
+        for chunk in RrdReader(path).stream().to_chunks():
+            if chunk.entity_path == "/eval/episode_0/camera" and not chunk.is_static:
+                d = chunk.to_record_batch().to_pydict()
+                rows += list(zip(d["frame"], d["EncodedImage:blob"]))
+    rows.sort(key=lambda r: r[0])
+    frames = [f for f, _ in rows]
+    for clock, record in capture.episodes:
+        assert clock.frame in frames  # the latest camera row in this episode is its own
+        if not record.images:
+            (blob,) = [b for f, b in rows if f == clock.frame]
+            img = np.asarray(Image.open(io.BytesIO(bytes(blob[0]))).convert("RGB"), np.float64)
+            assert np.abs(img[img.shape[0] // 2:] - 128).mean() < 3  # the grey placeholder
+    clock, record = next((c, r) for c, r in capture.episodes if r.images)
+    t, raw = record.images[0]
+    blob = next(b for f, b in rows if f == clock.frame + t * record.frames_per_step)
+    shown = np.asarray(Image.open(io.BytesIO(bytes(blob[0]))).convert("RGB"), np.float64)
+    band = max(10, raw.shape[0] // 24) + 6
+    assert np.abs(shown[:band] - raw[:band]).mean() > 20  # the label
+    assert np.abs(shown[band + 4:] - raw[band + 4:]).mean() < 8  # the picture itself
+
+
+def test_undefined_gag_series_are_not_logged_without_gag(tmp_path):
+    """mu = 0 (ira_nogag): no GAG ratio or cosine in the metrics, no -Q apart from the
+    actor loss in the recording; with mu > 0 all three are there."""
+    from ira.loop import Trainer
+
+    for algorithm, defined in (("ira_nogag", False), ("ira", True)):
+        cfg = configlib.resolve(tiny_config(algorithm, num_steps=150, eval_every=150,
+                                            log_every=10, **{
+                                                "logging.rerun.enabled": True,
+                                                "logging.probes.num": 0,
+                                                # each algorithm's own mu (tiny_config
+                                                # writes the paper's out)
+                                                "ira.mu_start": None, "ira.mu_end": None}))
+        assert (cfg.ira.mu_start > 0) == defined
+        workdir = str(tmp_path / algorithm)
+        os.makedirs(workdir)
+
+        logger, hooks = sinks.build(cfg, workdir, seed=0)
+        capture = Capture()
+        logger.sinks.append(capture)
+        trainer = Trainer(cfg, workdir, 0, "cpu", logger, hooks)
+        trainer.run()
+        trainer.close()
+        logger.close()
+        actor_rows = [v for _, v in capture.rows if "train/actor_loss" in v]
+        assert actor_rows
+        for v in actor_rows:
+            assert ("ira/gag_cosine" in v) == defined and ("ira/gag_grad_ratio" in v) == defined
+        rows = read_rrd([p for _, p in segments(workdir)])[0]
+        assert (rows["/train/actor_q_loss"] > 0) == defined
