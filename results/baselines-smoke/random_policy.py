@@ -1,4 +1,7 @@
-import numpy as np, sys
+import sys
+
+import numpy as np
+
 sys.path.insert(0, ".")
 import ira  # noqa
 from ira.envs import DMCEnv
@@ -7,8 +10,11 @@ for dom, task in (("cheetah", "run"), ("walker", "walk")):
     rng = np.random.default_rng(0)
     rets = []
     for _ in range(10):
-        env.reset(); total, last = 0.0, False
+        env.reset()
+        total, last = 0.0, False
         while not last:
-            s = env.step(rng.uniform(-1, 1, env.act_dim)); total += s.reward; last = s.last
+            s = env.step(rng.uniform(-1, 1, env.act_dim))
+            total, last = total + s.reward, s.last
         rets.append(total)
-    print(dom, task, "uniform random policy, 10 episodes:", round(float(np.mean(rets)), 1), "+-", round(float(np.std(rets)), 1))
+    print(dom, task, "uniform random policy, 10 episodes:", round(float(np.mean(rets)), 1),
+          "+-", round(float(np.std(rets)), 1))
