@@ -188,7 +188,9 @@ def test_a_gym_run_records_its_scene_camera_and_mcap_episodes(tmp_path):
             else:
                 rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     assert rows["/eval/episode_0/camera"] == 6 and rows["/world/torso"] == 2000
-    assert "/world/floor" in static and any(p.startswith("/world/torso/") for p in static)
+    # the body's geoms; the 40 m floor is left out of Rerun's scene (the grid stands in for it,
+    # so that the 3D view frames the body: ira/sinks/framing.py)
+    assert any(p.startswith("/world/torso/") for p in static) and "/world/floor" not in static
 
 
 def test_a_gym_run_killed_mid_episode_resumes_bit_identically(tmp_path):
