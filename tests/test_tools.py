@@ -294,3 +294,68 @@ def test_sweep_budgets_per_algorithm(tmp_path):
     p = subprocess.run([*base_args, "--num_steps=sac:125000"], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)
     assert p.returncode != 0 and "no budget for ppo, td3" in p.stderr
+
+
+def test_report_from_a_manifest_names_methods_as_it_says(tmp_path):
+    """--manifest: the runs a study's manifest lists, each under its row's method (not its
+    directory's name), one run under two names; --methods / --tasks keep a subset; the tables
+    equal those of the same runs under directories named as the methods."""
+    home, named = tmp_path / "home", tmp_path / "named"
+    rows = ["# a comment line", "method,run,source"]
+    for seed in range(2):
+        for task, cell, method, returns in (
+                ("cheetah-run", "td3-torch", "td3", [10, 20, 30 + seed, 40 + seed]),
+                ("cheetah-run", "ira-native-fp32", "ira", [10, 30, 50, 60 + 2 * seed]),
+                ("walker-walk", "td3-torch", "td3", [100, 200, 300, 300 + seed])):
+            backend = "native" if method == "ira" else None
+            d = fake_run(home, task, cell, seed, returns, backend=backend)
+            fake_run(named, task, method, seed, returns, backend=backend)
+            rows.append(f"{method},{d},runs/x/{task}/{method}/seed{seed}")
+            if method == "ira":  # the same runs read as a second cell
+                fake_run(named, task, "ira-again", seed, returns, backend=backend)
+                rows.append(f"ira-again,{d},")
+    manifest = tmp_path / "manifest.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+
+    def report(out, *args):
+        p = subprocess.run([sys.executable, "tools/report.py", *args, "--out", str(out),
+                            "--reps", "50", "--no_anchors"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        return out
+
+    a = report(tmp_path / "a", "--manifest", str(manifest))
+    b = report(tmp_path / "b", str(named))
+    for name in ("table.md", "at_frames.md", "aggregates.md", "runtime.md"):
+        assert (a / name).read_text() == (b / name).read_text(), name
+    table = (a / "table.md").read_text()
+    assert "| task | ira | ira-again | td3 |" in table and "native-fp32" not in table
+    listed = (a / "runs.md").read_text()
+    assert listed.count(" as `ira`") == 2 and listed.count(" as `ira-again`") == 2
+    assert "ira-native-fp32/seed0` as `ira-again`: 40,000 frames" in listed
+    c = report(tmp_path / "c", "--manifest", str(manifest), "--methods", "td3",
+               "--tasks", "walker-walk")
+    assert "| task | td3 |" in (c / "table.md").read_text()
+    assert (c / "runs.md").read_text().count(" as `td3`") == 2
+    assert "cheetah-run" not in (c / "table.md").read_text()
+
+    bad = tmp_path / "bad.csv"
+    for text, message in (("task,run\nx,y\n", "the header must be method,run,source"),
+                          (f"method,run,source\nira,{tmp_path / 'nowhere'},\n",
+                           "is not a run directory")):
+        bad.write_text(text)
+        p = subprocess.run([sys.executable, "tools/report.py", "--manifest", str(bad),
+                            "--out", str(tmp_path / "d")],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert p.returncode != 0 and message in p.stderr, p.stderr[-2000:]
+    p = subprocess.run([sys.executable, "tools/report.py", "--out", str(tmp_path / "e")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0 and "--manifest" in p.stderr
+    # the provenance table names each method's update path and flags the mixed task
+    p = subprocess.run([sys.executable, "tools/manifest.py", str(manifest)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "| cheetah-run | ira | 0, 1 | native fp32 | not recorded |" in p.stdout
+    assert "| walker-walk | td3 | 0, 1 | PyTorch | not recorded |" in p.stdout
+    assert "- cheetah-run: PyTorch: td3; native: ira, ira-again" in p.stdout
+    assert "- walker-walk" not in p.stdout  # one update path there

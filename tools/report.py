@@ -1,10 +1,13 @@
 r"""Tables, aggregates and plots from run directories, in the paper's forms.
 
   python tools/report.py runs/study --out results/study/report
+  python tools/report.py --manifest results/study-250k/manifest.csv --out results/study-250k/report
 
-Finds every run below the given roots (a directory holding config.json and evals.jsonl),
-groups them by task (domain-task) and method (the run directory's parent name, e.g. `td3`,
-`ira`, `ira-k5`), and writes to --out:
+Finds every run below the given roots (a directory holding config.json and evals.jsonl) and
+every run a study's manifest lists (`--manifest`, tools/manifest.py), groups them by task
+(domain-task) and method (below a root: the run directory's parent name, e.g. `td3`, `ira`,
+`ira-k5`; from a manifest: the method its row names), keeps only `--methods` / `--tasks`
+if given, and writes to --out:
 
 - table.md / table.csv: per task, mean +- std over seeds (np.std, ddof = 0, throughout) of
   each run's score (the mean of its last 10 evaluations, the paper's protocol), and the
@@ -56,6 +59,10 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 from ira.runinfo import read_jsonl  # noqa: E402
 
+TOOLS = os.path.dirname(os.path.abspath(__file__))
+if TOOLS not in sys.path:  # tools/manifest.py, also when this file is imported
+    sys.path.insert(0, TOOLS)
+
 ANCHORS = [os.path.join(ROOT, "results", "anchors", name)
            for name in ("dmc_published.csv", "td3_informal.csv", "ppo_published.csv")]
 
@@ -96,44 +103,59 @@ def value_columns(dirpath: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarra
 
 
 def find_runs(roots: list[str], max_frames: int | None = None,
-              min_frames: int | None = None, skipped: list | None = None) -> list[Run]:
-    """Runs below `roots`, cut at `max_frames`; runs that have not reached `min_frames` are
-    left out (and appended to `skipped` as (path, frames reached))."""
-    runs = []
+              min_frames: int | None = None, skipped: list | None = None,
+              methods: list[str] | None = None, tasks: list[str] | None = None,
+              manifest: str | None = None) -> list[Run]:
+    """Runs below `roots` (each run's method: its directory's parent's name), or those a
+    `manifest` lists (tools/manifest.py; the method its row names), cut at `max_frames`; only
+    `methods` / `tasks` if given; runs that have not reached `min_frames` are left out (and
+    appended to `skipped` as (path, frames reached))."""
+    specs: list[tuple[str, str | None]] = []
+    if manifest is not None:
+        from manifest import read_manifest  # tools/manifest.py, beside this file
+        specs += [(e.path, e.method) for e in read_manifest(manifest)]
     for root in roots:
         if not os.path.isdir(root):
             raise SystemExit(f"error: {root} is not a directory: pass run directories or their "
                              "parents")
         for dirpath, dirnames, filenames in os.walk(root):
             dirnames[:] = [d for d in dirnames if not d.startswith("previous-")]
-            if "config.json" not in filenames or "evals.jsonl" not in filenames:
-                continue
-            with open(os.path.join(dirpath, "config.json")) as f:
-                config = json.load(f)
-            rows = read_jsonl(os.path.join(dirpath, "evals.jsonl"))
-            if max_frames is not None:
-                rows = [r for r in rows if r["frame"] <= max_frames]
-            if not rows:
-                continue
-            if min_frames is not None and rows[-1]["frame"] < min_frames:
-                if skipped is not None:
-                    skipped.append((dirpath, rows[-1]["frame"]))
-                continue
-            meta_path = os.path.join(dirpath, "meta.json")
-            seed = json.load(open(meta_path))["seed"] if os.path.exists(meta_path) else 0
+            if "config.json" in filenames and "evals.jsonl" in filenames:
+                specs.append((dirpath, None))
+    runs = []
+    for dirpath, method in specs:
+        with open(os.path.join(dirpath, "config.json")) as f:
+            config = json.load(f)
+        method = method or os.path.basename(os.path.dirname(dirpath)) or config["algorithm"]
+        task = f"{config['env']['domain']}-{config['env']['task']}"
+        if (methods is not None and method not in methods) or (
+                tasks is not None and task not in tasks):
+            continue
+        rows = read_jsonl(os.path.join(dirpath, "evals.jsonl"))
+        if max_frames is not None:
+            rows = [r for r in rows if r["frame"] <= max_frames]
+        if not rows:
+            continue
+        if min_frames is not None and rows[-1]["frame"] < min_frames:
+            if skipped is not None:
+                skipped.append((dirpath, rows[-1]["frame"]))
+            continue
+        meta_path = os.path.join(dirpath, "meta.json")
+        seed = json.load(open(meta_path))["seed"] if os.path.exists(meta_path) else 0
 
-            def col(key, rows=rows):
-                return np.array([float(r.get(key, np.nan)) for r in rows])
+        def col(key, rows=rows):
+            return np.array([float(r.get(key, np.nan)) for r in rows])
 
-            q, mc = value_columns(dirpath, rows)
-            runs.append(Run(
-                path=dirpath, task=f"{config['env']['domain']}-{config['env']['task']}",
-                method=os.path.basename(os.path.dirname(dirpath)) or config["algorithm"],
-                seed=seed, frames=col("frame"), returns=col("eval/return"), q_mean=q,
-                mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10),
-                backend=config.get("agent", {}).get("backend", "torch")))
+        q, mc = value_columns(dirpath, rows)
+        runs.append(Run(
+            path=dirpath, task=task, method=method,
+            seed=seed, frames=col("frame"), returns=col("eval/return"), q_mean=q,
+            mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10),
+            backend=config.get("agent", {}).get("backend", "torch")))
     if not runs:
-        raise SystemExit(f"error: no runs (config.json + evals.jsonl) under {', '.join(roots)}")
+        where = ", ".join(([manifest] if manifest else []) + list(roots))
+        raise SystemExit(f"error: no runs (config.json + evals.jsonl) under {where}"
+                         + (" with those --methods / --tasks" if methods or tasks else ""))
     return runs
 
 
@@ -551,7 +573,15 @@ def runtime_table(groups) -> tuple[list[str], list[list[str]]]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("roots", nargs="+", help="run directories or their parents")
+    p.add_argument("roots", nargs="*", help="run directories or their parents (each run's "
+                   "method: its directory's parent's name)")
+    p.add_argument("--manifest", default=None,
+                   help="a study's manifest.csv (tools/manifest.py): its runs, each under the "
+                   "method its row names (beside any roots)")
+    p.add_argument("--methods", default="",
+                   help="comma list: only these methods (e.g. ira,td3)")
+    p.add_argument("--tasks", default="",
+                   help="comma list: only these tasks (e.g. cheetah-run)")
     p.add_argument("--out", required=True, help="folder for the tables and plots")
     p.add_argument("--frames", type=int, default=None,
                    help="ignore evaluations after this many simulator frames")
@@ -566,13 +596,21 @@ def main() -> None:
                    help="comma list of the methods in overestimation.png (default: all), "
                    "e.g. td3-d1,ira for the paper's TD3 (d=1) vs IRA (d=1)")
     a = p.parse_args()
+    if not a.roots and not a.manifest:
+        p.error("give run directories (or their parents) or --manifest")
     skipped: list[tuple[str, int]] = []
-    runs = find_runs(a.roots, a.frames, a.min_frames, skipped)
+    runs = find_runs(a.roots, a.frames, a.min_frames, skipped,
+                     methods=a.methods.split(",") if a.methods else None,
+                     tasks=a.tasks.split(",") if a.tasks else None, manifest=a.manifest)
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "runs.md"), "w") as f:
-        f.write("Runs in this report:\n\n" + "".join(
-            f"- `{os.path.relpath(r.path)}`: {int(r.frames[-1]):,} frames, "
-            f"{len(r.frames)} evaluations\n" for r in sorted(runs, key=lambda r: r.path)))
+        f.write("Runs in this report" + (f" (from `{os.path.relpath(a.manifest)}`, each as "
+                                         "its method there)" if a.manifest else "")
+                + ":\n\n" + "".join(
+                    f"- `{os.path.relpath(r.path)}`"
+                    + (f" as `{r.method}`" if a.manifest else "")
+                    + f": {int(r.frames[-1]):,} frames, {len(r.frames)} evaluations\n"
+                    for r in sorted(runs, key=lambda r: (r.path, r.method))))
         if skipped:
             f.write(f"\nLeft out (below --min_frames={a.min_frames:,}):\n\n" + "".join(
                 f"- `{os.path.relpath(p)}`: {int(fr):,} frames so far\n" for p, fr in skipped))

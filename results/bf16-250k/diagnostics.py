@@ -3,17 +3,23 @@ the mean over each seed's logged values in the bin, then the mean (and each seed
 
   python results/bf16-250k/diagnostics.py > results/bf16-250k/report/diagnostics_walker_ira.md
 
-Reads `runs/walker-walk/<cell>/seed*/metrics.jsonl` here (collect.sh copies them). Runs
-whose evaluations have not reached 250k frames are left out, as report.py's --min_frames does.
+Reads the metrics.jsonl of each cell's runs (manifest.csv's method) on walker-walk, from
+their homes under results/runs/. Runs whose evaluations have not reached 250k frames are
+left out, as report.py's --min_frames does.
 """
 
 from __future__ import annotations
 
 import json
 import statistics
+import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent.parent / "tools"))
+from manifest import read_manifest  # noqa: E402
+
+TASK = "walker-walk"
 # (cell, label, seeds or None for all): ira-fp32 is the study's seeds 0-2 (the cell `ira`)
 # and runs/bf16's seeds 3-5, also shown apart. ira-fp32-amd: seeds 0-2 again, on the AMD
 # EPYC, to tell the seeds from the machine; ira-fp32-old-amd: those seeds on the AMD EPYC at
@@ -60,7 +66,9 @@ def main() -> None:
         print(f"| cell | seeds | {head} |")
         print("|---|---:|" + "---:|" * len(BINS))
         for cell, label, seeds in CELLS:
-            files = sorted((HERE / "runs" / "walker-walk" / cell).glob("seed*/metrics.jsonl"))
+            files = sorted(Path(e.path) / "metrics.jsonl"
+                           for e in read_manifest(str(HERE / "manifest.csv"))
+                           if e.method == cell and Path(e.run).parts[2] == TASK)
             files = [f for f in files if finished(f.parent) and (
                 seeds is None or int(f.parent.name.removeprefix("seed")) in seeds)]
             if not files:

@@ -8,20 +8,25 @@ report/pooled_walker_ira.png.
 The four fp32 cells run the same computation: the commits between them change only the order
 of additions in the ranking pass (`bisect/`), and the two machines only MKL's kernels. So
 each run is one draw of the same method, and a seed fixes nothing past the first updates
-(seed 0 gave 896, 648 and 830 under three such perturbations). Reads
-`runs/walker-walk/<cell>/seed*/` here (collect.sh copies them).
+(seed 0 gave 896, 648 and 830 under three such perturbations). Reads the runs of each
+cell (manifest.csv's method) on walker-walk, from their homes under results/runs/.
 """
 
 from __future__ import annotations
 
 import json
 import statistics
+import sys
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
-HERE = Path(__file__).resolve().parent / "runs" / "walker-walk"
+STUDY = Path(__file__).resolve().parent
+sys.path.insert(0, str(STUDY.parent.parent / "tools"))
+from manifest import read_manifest  # noqa: E402
+
+TASK = "walker-walk"
 FP32 = [("ira", None, "Intel, the study (seeds 0-1 at 2aff51b, seed 2 at d2dbbec)"),
         ("ira-fp32", {3, 4, 5}, "AMD, 5bf40a4, seeds 3-5"),
         ("ira-fp32-amd", None, "AMD, 5bf40a4, seeds 0-2"),
@@ -35,7 +40,9 @@ HIGH = 750.0  # a split read off the runs after they ended (post hoc), not a pre
 def runs(cell: str, seeds: set[int] | None) -> list[dict]:
     """The finished runs' summary.json, each with its folder under "dir"."""
     out = []
-    for d in sorted((HERE / cell).glob("seed*"), key=lambda d: int(d.name[4:])):
+    dirs = [Path(e.path) for e in read_manifest(str(STUDY / "manifest.csv"))
+            if e.method == cell and Path(e.run).parts[2] == TASK]
+    for d in sorted(dirs, key=lambda d: int(d.name[4:])):
         if (seeds is None or int(d.name.removeprefix("seed")) in seeds) and (
                 d / "summary.json").exists():  # written when a run ends
             s = json.loads((d / "summary.json").read_text())
@@ -119,7 +126,7 @@ def main() -> None:
     hi_fp, hi_bf = int((fp >= HIGH).sum()), int((bf >= HIGH).sum())
     fisher = stats.fisher_exact([[hi_fp, len(fp) - hi_fp], [hi_bf, len(bf) - hi_bf]])
     plot({k: [r["dir"] for r in v] for k, v in pooled.items()},
-         HERE.parent.parent / "report" / "pooled_walker_ira.png")
+         STUDY / "report" / "pooled_walker_ira.png")
     print(f"\nMann-Whitney U on the returns at 250k: U = {u.statistic:.0f}, two-sided p = "
           f"{u.pvalue:.2f}.\n")
     print(f"Runs at or above {HIGH:.0f} at 250k (a split chosen after seeing the runs): fp32 "

@@ -2,9 +2,9 @@
 
     .venv/bin/python results/gag-scale/mu_sensitivity.py   (from the repository root)
 
-Reads the runs `collect.sh` copied into results/gag-scale/runs/cheetah-run: IRA without GAG
-(mu = 0, `ira-nogag`) and the scale-free `grad` form at mu_start 0.01, 0.03 and 0.1 (each
-decayed to a tenth in 10 steps over the run's updates, as the paper's 1 -> 0.1). Writes
+Reads the cheetah-run runs manifest.csv lists (from their homes under results/runs/): IRA
+without GAG (mu = 0, `ira-nogag`) and the scale-free `grad` form at mu_start 0.01, 0.03 and
+0.1 (each decayed to a tenth in 10 steps over the run's updates, as the paper's 1 -> 0.1). Writes
 `mu_sensitivity.md` (one row per cell: every seed, the mean and np.std over seeds,
 ddof = 0 as tools/report.py) and `mu_sensitivity.png` (seeds as dots, means as a line; the
 paper's GAG and TD3 with d = 1 as horizontal references). Only runs that reached 250k
@@ -20,7 +20,10 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RUNS = os.path.join(HERE, "runs", "cheetah-run")
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(HERE)), "tools"))
+from manifest import read_manifest  # noqa: E402
+
+TASK = "cheetah-run"
 FRAMES = 250_000
 GRID = [(0.0, "ira-nogag"), (0.01, "ira-grad-mu0.01"), (0.03, "ira-grad-mu0.03"),
         (0.1, "ira-grad-mu0.1")]
@@ -30,9 +33,10 @@ REFERENCES = [("ira", "the paper's GAG (mu 1 -> 0.1)"), ("td3-d1", "TD3, d = 1")
 def finished_runs(method: str) -> list[tuple[str, float, float]]:
     """(seed directory, return at FRAMES, score) of each run of `method` that reached FRAMES."""
     out = []
-    base = os.path.join(RUNS, method)
-    for seed in sorted(os.listdir(base)) if os.path.isdir(base) else []:
-        path = os.path.join(base, seed, "summary.json")
+    dirs = {os.path.basename(e.path): e.path for e in read_manifest(
+        os.path.join(HERE, "manifest.csv")) if e.method == method and e.run.split("/")[2] == TASK}
+    for seed in sorted(dirs):
+        path = os.path.join(dirs[seed], "summary.json")
         if not os.path.exists(path):
             continue
         with open(path) as f:

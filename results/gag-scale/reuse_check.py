@@ -4,7 +4,7 @@ the old run's training metrics bit for bit (same config, same seed).
   python -m ira.main --config=configs/cheetah.py:ira --seed=0 --workdir=/tmp/nogag_check \
       --config.num_steps=8000 --config.logging.progress=False --config.ira.mu_start=0 \
       --config.ira.mu_end=0 --config.agent.backend=native --threads=1
-  python results/gag-scale/reuse_check.py results/study-250k/runs/cheetah-run/ira-nogag/seed0 \
+  python results/gag-scale/reuse_check.py results/runs/cheetah-run/ira-nogag-native-fp32/seed0 \
       /tmp/nogag_check
 """
 import json
