@@ -319,17 +319,20 @@ def test_report_from_a_manifest_names_methods_as_it_says(tmp_path):
 
     def report(out, *args):
         p = subprocess.run([sys.executable, "tools/report.py", *args, "--out", str(out),
-                            "--reps", "50", "--no_anchors"],
+                            "--reps", "50", "--no_anchors", "--at", "20000,40000"],
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
         return out
 
     a = report(tmp_path / "a", "--manifest", str(manifest))
     b = report(tmp_path / "b", str(named))
-    for name in ("table.md", "at_frames.md", "aggregates.md", "runtime.md"):
+    for name in ("table.md", "at_frames.md", "aggregates.md", "runtime.md", "README.md"):
         assert (a / name).read_text() == (b / name).read_text(), name
     table = (a / "table.md").read_text()
     assert "| task | ira | ira-again | td3 |" in table and "native-fp32" not in table
+    seeds = (a / "seeds.md").read_text()  # every run's own values, two decimals
+    assert "| cheetah-run | ira | 1 | 56.00 | 30.00 | 62.00 | `" in seeds  # last 2 of 4
+    assert "| cheetah-run | ira-again | 1 | 56.00 | 30.00 | 62.00 | `" in seeds
     listed = (a / "runs.md").read_text()
     assert listed.count(" as `ira`") == 2 and listed.count(" as `ira-again`") == 2
     assert "ira-native-fp32/seed0` as `ira-again`: 40,000 frames" in listed

@@ -25,6 +25,8 @@ if given, and writes to --out:
   matching frames and labelled as other implementations;
 - at_frames.md: per task, the evaluation return at fixed simulator frames (--at), mean +-
   std over the seeds that reached them;
+- seeds.md: every run's score and return at those frames (two decimals, with its path): the
+  per-seed values behind table.md and at_frames.md;
 - anchors_at_frames.md: the published results at those frames (interpolated between
   published frames where needed, and marked so);
 - runtime.md: wall time per 1M simulator frames per task, method and update backend
@@ -258,6 +260,22 @@ def at_frames_table(groups, frames: list[int]) -> tuple[list[str], list[list[str
                            if vals else "-")
             if any(c != "-" for c in row[2:]):
                 rows.append(row)
+    return header, rows
+
+
+def seeds_table(groups, frames: list[int]) -> tuple[list[str], list[list[str]]]:
+    """Every run's own values, the inputs of table.md and at_frames.md: its score and its
+    evaluation return at exactly these frames ("-" where it has none), two decimals, so that
+    a seed's value quoted elsewhere can be read off (and rounded once) here."""
+    header = ["task", "method", "seed", "score", *[f"{f:,}" for f in frames], "run"]
+    rows = []
+    for task in sorted(groups):
+        for m in sorted(groups[task]):
+            for r in sorted(groups[task][m], key=lambda r: (r.seed, r.path)):
+                at = [f"{float(r.returns[r.frames == f][0]):.2f}" if np.any(r.frames == f)
+                      else "-" for f in frames]
+                rows.append([task, m, str(r.seed), f"{r.score():.2f}", *at,
+                             f"`{os.path.relpath(r.path)}`"])
     return header, rows
 
 
@@ -627,6 +645,12 @@ def main() -> None:
     with open(os.path.join(a.out, "at_frames.md"), "w") as f:
         f.write(at_intro + at_text)
     print(at_text)
+
+    sh, sr = seeds_table(groups, at)
+    with open(os.path.join(a.out, "seeds.md"), "w") as f:
+        f.write("Every run's score (mean of its last 10 evaluations) and evaluation return at "
+                "these simulator frames, two decimals: the values table.md and at_frames.md "
+                "average over seeds.\n\n" + markdown(sh, sr))
 
     header, rows, _ = score_table(groups)
     table = markdown(header, rows)
