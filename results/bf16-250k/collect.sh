@@ -13,4 +13,5 @@ tools/collect.sh --manifest "$manifest"
   --at 100000,250000 --min_frames 250000
 .venv/bin/python results/bf16-250k/diagnostics.py > "$out/report/diagnostics_walker_ira.md"
 .venv/bin/python results/bf16-250k/pooled.py > "$out/report/pooled_walker_ira.md"
+.venv/bin/python results/bf16-250k/subsets.py > "$out/report/subsets.md"
 .venv/bin/python tools/manifest.py "$manifest" > "$out/provenance.md"
