@@ -146,4 +146,6 @@ def _record(agent, index, traj, gamma, frames_per_step, images, pos, quat) -> Ep
         rec.distances = nb["distances"].cpu().numpy()
         if "target_q" in nb:
             rec.neighbour_q = nb["target_q"].cpu().numpy()
+            rec.neighbour_opt = nb["opt"].cpu().numpy()
+            rec.neighbour_sub = nb["sub"].cpu().numpy()
     return rec

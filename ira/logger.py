@@ -44,8 +44,9 @@ class EpisodeRecord:
     obs [T, O], action [T, A], reward [T], discount [T], q [T, E] (online critics at
     (s_t, a_t)), mc_return [T] (discounted Monte-Carlo return from t, with the config's
     discount), and optionally: neighbours [T, K, A], distances [T, K], neighbour_q [T, K]
-    (min target-Q), images (list of (t, [H, W, 3] uint8)), body_pos [T, nbody, 3] and
-    body_quat [T, nbody, 4] (wxyz) for the 3D scene.
+    (min target-Q), neighbour_opt / neighbour_sub [T] (the learner's own ranking: indices
+    of a_opt and a_sub into K, as its update uses them), images (list of (t, [H, W, 3]
+    uint8)), body_pos [T, nbody, 3] and body_quat [T, nbody, 4] (wxyz) for the 3D scene.
     """
 
     index: int  # which evaluation episode of this evaluation (0-based)
@@ -59,6 +60,8 @@ class EpisodeRecord:
     neighbours: np.ndarray | None = None
     distances: np.ndarray | None = None
     neighbour_q: np.ndarray | None = None
+    neighbour_opt: np.ndarray | None = None
+    neighbour_sub: np.ndarray | None = None
     images: list[tuple[int, np.ndarray]] = dataclasses.field(default_factory=list)
     body_pos: np.ndarray | None = None
     body_quat: np.ndarray | None = None

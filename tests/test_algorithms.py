@@ -43,6 +43,36 @@ def test_the_loop_imports_no_learner_it_does_not_run():
     assert out == "[]"
 
 
+def imported_modules(path: str) -> set[str]:
+    """Every module a source file imports, at the top or inside functions."""
+    import ast
+
+    tree = ast.parse(open(path).read())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
+def test_no_import_circles_between_the_sinks_the_loop_and_the_learners():
+    """The circles issue 41 found: the MCAP and Rerun sinks share ira/sinks/media.py instead of
+    importing each other; the loop asks the registry instead of importing PPO's and MBPO's
+    trainers (which import it); the native update asks the learner for its kernel instead of
+    importing SAC (which imports it)."""
+    import os
+
+    def imports(name):
+        return imported_modules(os.path.join(ROOT, *name.split(".")) + ".py")
+
+    assert not any("rerun_sink" in m for m in imports("ira.sinks.mcap_sink"))
+    assert not any("mcap_sink" in m for m in imports("ira.sinks.rerun_sink"))
+    assert not any(m.startswith(("ira.ppo", "ira.mbpo")) for m in imports("ira.loop"))
+    assert not any(m.startswith("ira.sac") for m in imports("ira.native_update"))
+
+
 def test_a_new_setting_of_the_switches_is_one_entry(monkeypatch, tmp_path):
     monkeypatch.setitem(algorithms.ALGORITHMS, "td3_every_step",
                         algorithms.AlgorithmSpec(2, 1, 0.2, "none", False))

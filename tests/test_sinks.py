@@ -476,8 +476,11 @@ def test_mcap_episode_files_read_back(run):
                                       rec.neighbours)
         np.testing.assert_array_equal(np.float32([m["target_q"] for m in msgs["/neighbours"]]),
                                       rec.neighbour_q)
-        opt, _ = mcap_sink.opt_sub(rec.neighbour_q)
-        assert [m["opt"] for m in msgs["/neighbours"]] == opt.tolist()
+        # a_opt / a_sub as the learner ranked them (EpisodeRecord), not re-ranked by the sink
+        assert [m["opt"] for m in msgs["/neighbours"]] == rec.neighbour_opt.tolist()
+        assert [m["sub"] for m in msgs["/neighbours"]] == rec.neighbour_sub.tolist()
+        top = np.argmax(rec.neighbour_q, axis=1)  # the best target-Q (no ties in float data)
+        np.testing.assert_array_equal(rec.neighbour_opt, top)
         assert [t for t, _, _ in ep.messages["/obs"]] == [t * 20_000_000 for t in range(25)]
         # The 3D scene: world -> cart and pole_1 at every step, at the recorded poses.
         tf = msgs["/tf"][7].transforms

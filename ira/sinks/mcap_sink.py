@@ -70,18 +70,6 @@ def episode_files(directory: str) -> list[str]:
     return sorted(p for p in paths if _NAME.search(os.path.basename(p)))
 
 
-def opt_sub(neighbour_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of a_opt and a_sub from target-Q [..., K] (the learner's own ranking)."""
-    import torch
-
-    from ira.losses import rank_neighbours
-
-    q = torch.from_numpy(np.asarray(neighbour_q, np.float32))
-    flat = q.reshape(-1, q.shape[-1])
-    opt, sub = rank_neighbours(flat)
-    return opt.view(q.shape[:-1]).numpy(), sub.view(q.shape[:-1]).numpy()
-
-
 # ---------------------------------------------------------------------- schemas
 
 _IRA_FIELDS = {  # message -> [(field, type, repeated)]; types: u32, f64, i32, or a message
@@ -161,7 +149,7 @@ class McapSink(Sink):
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
         from mcap.writer import CompressionType, Writer
 
-        from ira.sinks.rerun_sink import encode_jpeg
+        from ira.sinks.media import encode_jpeg
 
         dt = self.context.control_timestep
         if dt is None:
@@ -206,9 +194,7 @@ class McapSink(Sink):
 
             if scene is not None:
                 put("/scene", 0, 0, scene.scene_update(0))
-            opt = sub = None
-            if record.neighbour_q is not None:
-                opt, sub = opt_sub(record.neighbour_q)
+            opt, sub = record.neighbour_opt, record.neighbour_sub
             images = dict(record.images)
             for t in range(T):
                 if t in images:
@@ -227,7 +213,7 @@ class McapSink(Sink):
                     msg = M["Neighbours"](t=t, distances=record.distances[t].tolist())
                     for a in record.neighbours[t]:
                         msg.actions.add(values=a.tolist())
-                    if opt is not None:
+                    if record.neighbour_q is not None:
                         msg.target_q.extend(record.neighbour_q[t].tolist())
                         msg.opt, msg.sub = int(opt[t]), int(sub[t])
                     put("/neighbours", t, ns[t], msg)
@@ -488,6 +474,8 @@ def to_record(ep: EpisodeFile) -> tuple[Clock, EpisodeRecord, ReplayScene | None
         rec.distances = np.array([m["distances"] for m in nb], np.float32)
         if "target_q" in nb[0]:
             rec.neighbour_q = np.array([m["target_q"] for m in nb], np.float32)
+            rec.neighbour_opt = np.array([m["opt"] for m in nb], np.int64)
+            rec.neighbour_sub = np.array([m["sub"] for m in nb], np.int64)
     for _, t, m in ep.messages.get("/camera", []):
         if t < n:
             image = Image.open(io.BytesIO(m["data"]))

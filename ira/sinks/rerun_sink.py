@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import glob
-import io
 import os
 import re
 import uuid
@@ -47,6 +46,7 @@ import rerun.blueprint as rrb  # noqa: E402
 from ira import logger as logger_lib  # noqa: E402
 from ira.logger import Clock, EpisodeRecord, Sink  # noqa: E402
 from ira.sinks import scene as scene_lib  # noqa: E402
+from ira.sinks.media import encode_jpeg  # noqa: E402, F401 (also re-exported for the tools)
 
 _SEGMENT = re.compile(r"recording-(\d{4,})\.rrd$")
 
@@ -65,13 +65,6 @@ def segments(workdir: str) -> list[tuple[int, str]]:
     return sorted(out)
 
 
-def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
-    """[H, W, 3] uint8 -> JPEG bytes."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
 
 
 # Ten colours that stay apart on a light background (Tableau 10), in order of use per plot.
@@ -679,13 +672,10 @@ class RerunSink(Sink):
         if record.distances is not None:
             series("neighbours/distance", record.distances)
         if record.neighbour_q is not None:
-            from ira.sinks.mcap_sink import opt_sub
-
-            opt, sub = opt_sub(record.neighbour_q)
             series("neighbours/target_q", record.neighbour_q)
-            series("neighbours/opt", opt)
+            series("neighbours/opt", record.neighbour_opt)
             if record.neighbour_q.shape[1] > 1:  # a_sub is undefined with one neighbour
-                series("neighbours/sub", sub)
+                series("neighbours/sub", record.neighbour_sub)
         self._style(series_values)
         if record.index == 0:
             self._log_camera(rec, record, times, clock)
