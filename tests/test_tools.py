@@ -362,3 +362,74 @@ def test_report_from_a_manifest_names_methods_as_it_says(tmp_path):
     assert "| walker-walk | td3 | 0, 1 | PyTorch | not recorded |" in p.stdout
     assert "- cheetah-run: PyTorch: td3; native: ira, ira-again" in p.stdout
     assert "- walker-walk" not in p.stdout  # one update path there
+
+
+def bench_references():
+    """Every `bench/...` path in the repository's Markdown, Python, C and text files (and
+    `archive/...` and bare `name.log` in bench/'s own Markdown), with the file it is in.
+    The archive's old outputs (records: their logs, JSON and Markdown tables) keep the
+    paths they were written with."""
+    import re
+
+    listed = subprocess.run(["git", "ls-files", "*.md", "*.py", "*.c", "*.txt", "*.sh"],
+                            cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    pattern = re.compile(r"(?<![\w/.-])bench/[\w./*<>-]*[\w*>]")
+    relative = re.compile(r"(?<![\w/.-])archive/[\w./*<>-]*[\w*>]")
+    bare = re.compile(r"`((?:\.\./)?[\w.-]+\.(?:json|log|md|py|c))[`']")
+    refs = []
+    for name in listed:
+        if name.startswith("bench/archive/") and name.endswith(".md") and not name.endswith(
+                "README.md"):
+            continue  # an old output table: a record
+        text = open(os.path.join(ROOT, name), encoding="utf-8", errors="replace").read()
+        for m in pattern.finditer(text):
+            refs.append((name, m.group(0)))
+        if name.startswith("bench/") and name.endswith(".md"):  # relative to its folder
+            here = os.path.dirname(name)
+            for m in relative.finditer(text):
+                refs.append((name, os.path.join(here, m.group(0))))
+            for m in bare.finditer(text):  # `update.json` in bench/README.md's table
+                refs.append((name, os.path.normpath(os.path.join(here, m.group(1)))))
+    return refs
+
+
+def test_every_bench_path_mentioned_exists():
+    refs = bench_references()
+    assert len(refs) > 100  # the scan finds the references (README, WORKSPACE, bench's own)
+    assert ("README.md", "bench/README.md") in refs
+    import glob
+
+    # a template (`bench/knn_isa_<cpu>.log`) names no file; a glob must match at least one
+    missing = sorted({f"{name}: {path}" for name, path in refs if "<" not in path
+                      and not glob.glob(os.path.join(ROOT, path))})
+    assert not missing, "paths that point at no file:\n" + "\n".join(missing)
+
+
+def test_bench_entry_point_lists_the_suite_and_stamps_outputs(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "bench", "list"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    for name, script in (("update", "tools/bench.py"), ("loop", "bench/loop_overhead.py"),
+                         ("bitcheck", "bench/bitcheck_runs.py")):
+        assert any(line.split()[:2] == [name, script] for line in p.stdout.splitlines())
+    for line in p.stdout.splitlines():  # every script the suite names is there
+        if line and not line.startswith(" "):
+            assert os.path.exists(os.path.join(ROOT, line.split()[1])), line
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_suite",
+                                                  os.path.join(ROOT, "bench", "__main__.py"))
+    suite = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(suite)
+    st = {"commit": "abc", "cpu": "X", "command": "python -m bench run x", "date": "d"}
+    js, md, other = tmp_path / "o.json", tmp_path / "o.md", tmp_path / "o.csv"
+    js.write_text(json.dumps({"rows": [1]}))
+    md.write_text("| a |\n")
+    other.write_text("a\n")
+    assert suite.outputs(["--out", str(js), "--md=" + str(md), "--x", "y"]) == [str(js), str(md)]
+    assert suite.stamp_file(str(js), st) == str(js)
+    assert json.loads(js.read_text()) == {"stamp": st, "rows": [1]}
+    suite.stamp_file(str(md), st)
+    assert md.read_text().startswith("Stamp: commit `abc`, CPU X") and md.read_text().endswith(
+        "| a |\n")
+    assert suite.stamp_file(str(other), st) == str(other) + ".stamp.json"

@@ -1,7 +1,8 @@
 r"""TD3, SAC and PPO side by side: the cost of each part of a policy step, and the hours per
 1M simulator frames they add up to (1 torch thread, the default configs on cheetah-run).
 
-  OMP_NUM_THREADS=1 nice -n 5 python bench/baselines_speed.py --rounds 7 > bench/baselines_speed.log
+  OMP_NUM_THREADS=1 nice -n 5 python bench/archive/learners/baselines_speed.py --rounds 7 \
+      > bench/archive/learners/baselines_speed.log
 
 Parts, each timed in interleaved rounds (so that machine noise hits them alike; medians):
 - `update`: TD3 (d=2) and SAC `agent.update(replay.sample(256))` on random data; PPO one
@@ -26,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 
 import ira  # noqa: E402,F401

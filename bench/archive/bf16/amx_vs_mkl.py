@@ -4,7 +4,7 @@ IRA with k = 10 on the saturated action set): the four parameter vectors after 1
 from the same state and batches, compared bit for bit (issue 15: the equivalence measured
 on MKL's path, bench/bf16_equivalence.log, carries over where the two agree exactly).
 
-  python bench/amx_vs_mkl.py
+  python bench/archive/bf16/amx_vs_mkl.py
 
 Both accumulate the exact bf16 x bf16 products in K order in fp32; nothing forces the same
 order, so this is an observation about this MKL, not a guarantee (tests/test_amx.py holds
@@ -16,7 +16,7 @@ import sys
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 sys.path.insert(0, ROOT)
 import bench  # noqa: E402

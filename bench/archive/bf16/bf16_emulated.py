@@ -1,7 +1,8 @@
 r"""What `agent.bf16_emulate=True` costs: the native IRA update in fp32 and in bf16 on this CPU,
 side by side in one process, interleaved rounds, one thread.
 
-  python bench/bf16_emulated.py --rounds 20 > bench/bf16_emulated_amd_epyc.log
+  python bench/archive/bf16/bf16_emulated.py --rounds 20 \
+      > bench/archive/bf16/bf16_emulated_amd_epyc.log
 
 On a CPU without bf16 instructions, bf16 runs MKL's generic code for cblas_gemm_bf16bf16f32
 (the same rounding as the hardware's; `tests/test_native_bf16.py`). This says what that path
@@ -22,7 +23,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 
 from configs import base  # noqa: E402

@@ -1,6 +1,7 @@
 r"""PEER's update on the PyTorch and native backends, beside TD3's (both d = 2), side by side.
 
-  OMP_NUM_THREADS=1 nice -n 5 python bench/peer_native.py --rounds 9 > bench/peer_native.log
+  OMP_NUM_THREADS=1 nice -n 5 python bench/archive/learners/peer_native.py --rounds 9 \
+      > bench/archive/learners/peer_native.log
 
 Cheetah sizes (17 obs, 6 actions), batch 256, 256-256 networks, random data; each kind is
 `agent.update(replay.sample(256))`, timed in interleaved rounds (machine noise hits every
@@ -17,7 +18,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 

@@ -7,7 +7,7 @@
  * the packing, the three products in one sweep) would do better.
  *
  *   gcc -O3 -std=gnu11 -march=native -ffp-contract=off -fno-math-errno -Iira \
- *       bench/amx_split_probe.c -o /tmp/amx_split_probe -lm -ldl
+ *       bench/archive/bf16/amx_split_probe.c -o /tmp/amx_split_probe -lm -ldl
  *   /tmp/amx_split_probe "$(python -c 'import torch, os; print(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))')"
  */
 #include "_update.c"

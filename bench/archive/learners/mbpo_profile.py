@@ -1,7 +1,8 @@
 """Summarises a py-spy raw profile (`py-spy record -f raw`) into inclusive/self shares.
 
   py-spy record -d 60 -r 50 -p PID -f raw -o /tmp/prof.raw --nonblocking
-  python bench/mbpo_profile.py /tmp/prof.raw > bench/mbpo_profile.log
+  python bench/archive/learners/mbpo_profile.py /tmp/prof.raw \
+      > bench/archive/learners/mbpo_profile.log
 """
 import collections
 import sys

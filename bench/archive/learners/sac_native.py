@@ -1,7 +1,8 @@
 r"""SAC's update on the native backend beside SAC on PyTorch and TD3 native (1 torch thread,
 cheetah-run sizes: obs 17, act 6, hidden 256-256, batch 256, the default configs).
 
-  OMP_NUM_THREADS=1 nice -n 5 python bench/sac_native.py --rounds 9 > bench/sac_native.log
+  OMP_NUM_THREADS=1 nice -n 5 python bench/archive/learners/sac_native.py --rounds 9 \
+      > bench/archive/learners/sac_native.log
 
 Each row is `agent.update(replay.sample(256))` on random replay data, timed in interleaved
 rounds (every row once per round, so machine noise hits them alike); medians over rounds.
@@ -24,7 +25,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 
 from configs import base  # noqa: E402

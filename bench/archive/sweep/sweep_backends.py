@@ -1,8 +1,9 @@
 """The same 4-run grid through `tools/sweep.py --backend=local` and `--backend=ray` (a local
 Ray), side by side in one session: start-up overhead per run and the grid's throughput.
 
-  python bench/sweep_backends.py --out bench/sweep_backends.json --install \
-      | tee bench/sweep_backends.log
+  python bench/archive/sweep/sweep_backends.py --out bench/archive/sweep/sweep_backends.json \
+      --install \
+      | tee bench/archive/sweep/sweep_backends.log
 
 Rounds alternate the backends (local, ray, local, ray, ...), each on a fresh root. A sampler
 records, for each run, when its `python -m ira.main` process started (from /proc, to 10 ms)
@@ -32,7 +33,7 @@ import time
 
 import psutil
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 TINY = ["--config.env.time_limit=0.5", "--config.start_steps=100", "--config.eval_every=500",
         "--config.eval_episodes=2", "--config.checkpoint_every=500", "--config.log_every=100",
         "--config.agent.hidden=(64,64,)", "--config.agent.batch_size=64",
@@ -161,7 +162,7 @@ def main() -> None:
         for backend in ("local", "ray"):
             rows.append(one_round(backend, a.num_steps, a.parallel))
             print(json.dumps({"round": r, **rows[-1]}), flush=True)
-    out = {"command": " ".join(["python", "bench/sweep_backends.py", *sys.argv[1:]]),
+    out = {"command": " ".join(["python", "bench/archive/sweep/sweep_backends.py", *sys.argv[1:]]),
            "num_steps": a.num_steps, "parallel": a.parallel, "rounds": rows,
            "machine": f"{os.cpu_count()} cpus, load average at the end "
                       f"{os.getloadavg()[0]:.1f}"}

@@ -1,7 +1,8 @@
 r"""MBPO's parts side by side with SAC's update (1 torch thread, cheetah-run's sizes), and the
 compute per 100k simulator frames they add up to.
 
-  OMP_NUM_THREADS=1 nice -n 5 python bench/mbpo_speed.py --rounds 7 > bench/mbpo_speed.log
+  OMP_NUM_THREADS=1 nice -n 5 python bench/archive/learners/mbpo_speed.py --rounds 7 \
+      > bench/archive/learners/mbpo_speed.log
 
 Parts, timed in interleaved rounds (machine noise hits them alike; medians):
 - `model/epoch`: one model-training epoch at the default model (7 members, 4 x 200 swish,
@@ -39,7 +40,7 @@ import time
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 
 import ira  # noqa: E402,F401

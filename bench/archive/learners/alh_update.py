@@ -1,6 +1,6 @@
 r"""ALH's update time against TD3's (both d = 2), PyTorch and native backends, side by side.
 
-  python bench/alh_update.py --threads 1 > bench/alh_update.log
+  python bench/archive/learners/alh_update.py --threads 1 > bench/archive/learners/alh_update.log
 
 At cheetah's (17/6) and humanoid's (67/21) sizes, on random data, batch 256, 256-256
 networks and the configs' defaults (H = 64, hypothesis subsets of 128, a memory step every
@@ -26,7 +26,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 

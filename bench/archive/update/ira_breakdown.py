@@ -1,6 +1,6 @@
 r"""Where an IRA update's extra time goes (cheetah sizes, 1 torch thread).
 
-  python bench/ira_breakdown.py
+  python bench/archive/update/ira_breakdown.py
 
 Builds the IRA agent of tools/bench.py (n = 2e5 saturated actions, k = 10, L-inf) and
 times, interleaved over 8 rounds: the exact k-NN search of 256 queries, the ranking pass
@@ -16,7 +16,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 sys.path.insert(0, ROOT)
 import bench  # noqa: E402

@@ -1,10 +1,10 @@
 r"""torch profiler table of 20 updates (1 torch thread), sorted by self CPU time.
 
-  python bench/profile_update.py [td3_d1|td3_d2|ira] [cheetah|humanoid]
+  python bench/archive/update/profile_update.py [td3_d1|td3_d2|ira] [cheetah|humanoid]
 
 Uses the agent of tools/bench.py (random replay data; IRA with n = 2e5 saturated actions).
 The profiler adds its own per-op overhead, so read the shares of the elementwise kernels
-from it, and the time of the products from bench/gemm_probe.py.
+from it, and the time of the products from bench/archive/update/gemm_probe.py.
 """
 
 import os
@@ -13,7 +13,7 @@ import sys
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 sys.path.insert(0, ROOT)
 import bench  # noqa: E402

@@ -9,7 +9,8 @@ bitmaps, n = 2e5, k = 10, L-inf, one thread), and then whole native IRA updates
 (tools/bench.py's, cheetah and humanoid sizes) whose index runs on each form, also
 interleaved. Forms the CPU lacks are left out.
 
-    python bench/knn_isa.py --rounds 60 > bench/knn_isa_<cpu>.log
+    python bench/archive/retrieval/knn_isa.py --rounds 60 \
+        > bench/archive/retrieval/knn_isa_<cpu>.log
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from ira import retrieval, runinfo  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
 from ira.native_update import cpu_flags  # noqa: E402
@@ -46,7 +47,7 @@ def with_form(lib, make):
 
 
 def load_tools_bench():
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench.py"
+    path = Path(__file__).resolve().parents[3] / "tools" / "bench.py"
     spec = importlib.util.spec_from_file_location("tools_bench", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

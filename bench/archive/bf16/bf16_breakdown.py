@@ -1,6 +1,6 @@
 r"""Where a native update's time goes, fp32 vs bf16 (issue 15: why the 3x is not reached).
 
-  python bench/bf16_breakdown.py [--task cheetah|humanoid] [--rounds 60]
+  python bench/archive/bf16/bf16_breakdown.py [--task cheetah|humanoid] [--rounds 60]
 
 For each kind (TD3 d=1; IRA; native fp32, bf16 as configured, bf16 with no part kept in
 fp32) it times, 1 thread, the kernel call alone (`NativeUpdate.policy` + `update` on a fixed
@@ -22,7 +22,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 sys.path.insert(0, ROOT)
 import bench  # noqa: E402

@@ -1,6 +1,6 @@
 r"""Does torch.compile speed up the twin-critic loss's forward + backward on this CPU?
 
-  python bench/compile_probe.py
+  python bench/archive/update/compile_probe.py
 
 Times `flat_grad(td_loss(critic(obs, act)), params)` (the critic half of a TD3 update,
 cheetah sizes, batch 256, 1 torch thread) eagerly and through `torch.compile` (inductor),
@@ -15,7 +15,7 @@ import time
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..")))
 from ira.networks import EnsembleCritic, flat_grad  # noqa: E402
 
 

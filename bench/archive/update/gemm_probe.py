@@ -1,6 +1,6 @@
 r"""How close to the arithmetic floor can a TD3 update get with this machine's GEMMs?
 
-  python bench/gemm_probe.py [--kind td3_d1|ira] [--task cheetah|humanoid]
+  python bench/archive/update/gemm_probe.py [--kind td3_d1|ira] [--task cheetah|humanoid]
 
 Times, alone and back to back, every matrix product of one update (batch 256, hidden 256;
 twin critics as `bmm` over 2 members, the rest as `mm`, as `ira/networks.py` runs them;
@@ -18,7 +18,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 sys.path.insert(0, ROOT)
 import bench  # noqa: E402
