@@ -56,9 +56,21 @@ SUITE: dict[str, tuple[str, str, str]] = {
 }
 
 
+def _runinfo():
+    """`ira/runinfo.py` alone: importing the `ira` package would set MUJOCO_GL in this
+    process's environment, which the benchmark's process would inherit as the user's
+    choice (`ira.USER_MUJOCO_GL`) and so skip the EGL -> OSMesa fallback."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_bench_runinfo",
+                                                  os.path.join(ROOT, "ira", "runinfo.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def stamp(argv: list[str]) -> dict:
-    sys.path.insert(0, ROOT)
-    from ira import runinfo
+    runinfo = _runinfo()
 
     return {"commit": runinfo.git_commit(), "cpu": runinfo.cpu(),
             "command": shlex.join(["python", "-m", "bench", *argv]),

@@ -371,7 +371,8 @@ def bench_references():
     paths they were written with."""
     import re
 
-    listed = subprocess.run(["git", "ls-files", "*.md", "*.py", "*.c", "*.txt", "*.sh"],
+    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard",
+                             "*.md", "*.py", "*.c", "*.txt", "*.sh"],
                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     pattern = re.compile(r"(?<![\w/.-])bench/[\w./*<>-]*[\w*>]")
     relative = re.compile(r"(?<![\w/.-])archive/[\w./*<>-]*[\w*>]")
@@ -381,6 +382,8 @@ def bench_references():
         if name.startswith("bench/archive/") and name.endswith(".md") and not name.endswith(
                 "README.md"):
             continue  # an old output table: a record
+        if not os.path.isfile(os.path.join(ROOT, name)):  # deleted, not yet committed
+            continue
         text = open(os.path.join(ROOT, name), encoding="utf-8", errors="replace").read()
         for m in pattern.finditer(text):
             refs.append((name, m.group(0)))
@@ -433,3 +436,28 @@ def test_bench_entry_point_lists_the_suite_and_stamps_outputs(tmp_path):
     assert md.read_text().startswith("Stamp: commit `abc`, CPU X") and md.read_text().endswith(
         "| a |\n")
     assert suite.stamp_file(str(other), st) == str(other) + ".stamp.json"
+
+
+def test_bench_run_stamps_and_leaves_the_environment_alone(tmp_path):
+    """`python -m bench run` on a real (short) benchmark: the stamp line first, the log, and
+    no MUJOCO_GL of its own in the benchmark's environment (ira would take it for the
+    user's choice)."""
+    log = tmp_path / "help.log"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    p = subprocess.run([sys.executable, "-m", "bench", "run", "--log", str(log), "memory",
+                        "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                       env=env)
+    assert p.returncode == 0, p.stderr
+    first, *rest = p.stdout.splitlines()
+    st = json.loads(first.removeprefix("# stamp: "))
+    assert set(st) == {"commit", "cpu", "command", "date"} and len(st["commit"]) >= 40
+    assert st["command"] == f"python -m bench run --log {log} memory --help"
+    assert "usage: bench_memory.py" in "\n".join(rest)
+    assert log.read_text().splitlines()[0] == first
+    probe = subprocess.run(
+        [sys.executable, "-c", "import importlib.util, os, sys; sys.argv = ['x']; "
+         "spec = importlib.util.spec_from_file_location('m', 'bench/__main__.py'); "
+         "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m); "
+         "m.stamp([]); print(os.environ.get('MUJOCO_GL'))"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert probe.stdout.strip() == "None", probe.stderr
