@@ -1,0 +1,67 @@
+"""tools/screenshot_recording.py without a browser: the 3D panel's non-grid share and the tab
+bar's titles, on synthetic pictures drawn like Rerun 0.41's web viewer."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from .helpers import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+import screenshot_recording as shots  # noqa: E402
+
+
+def viewer(h=400, w=600, box=(200, 100, 500, 380), grid_every=20):
+    """A white UI with a left-panel border at x = 99, a 3D panel in `box` of the scene's
+    background with antialiased grid lines (alpha 110 and half of it) every `grid_every` px
+    (none on the panel's edge)."""
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[:, 99] = 223
+    x0, y0, x1, y1 = box
+    bg = np.asarray(shots.SCENE_BACKGROUND, np.float64)
+    grid = np.asarray(shots.GRID_COLOR, np.float64)
+    panel = np.tile(bg, (y1 - y0, x1 - x0, 1))
+    for alpha, offset in ((110 / 255, 0), (55 / 255, 1)):  # a line and its antialiased edge
+        line = np.round(alpha * grid + (1 - alpha) * bg)
+        panel[grid_every // 2 + offset::grid_every, :] = line
+        panel[:, grid_every // 2 + offset::grid_every] = line
+    img[y0:y1, x0:x1] = panel.astype(np.uint8)
+    return img
+
+
+def test_an_empty_grid_has_share_zero_and_its_box_is_the_panel():
+    s = shots.panel_share(viewer())
+    assert s.box == (200, 100, 500, 380)
+    assert s.share == 0.0
+
+
+def test_a_drawn_body_counts_its_pixels_whatever_its_colour():
+    img = viewer()
+    img[150:200, 250:310] = (178, 127, 76)  # walker's "self" material
+    img[300:310, 400:420] = (40, 40, 40)  # dark, but off the background-grid line
+    s = shots.panel_share(img)
+    assert s.share == pytest.approx((50 * 60 + 10 * 20) / (300 * 280))
+
+
+def test_text_and_the_camera_outside_the_panel_do_not_count():
+    img = viewer()
+    img[10:30, 120:190] = (30, 30, 30)  # a title
+    img[50:90, 520:590] = (0, 200, 0)  # another panel's image
+    assert shots.panel_share(img).share == 0.0
+
+
+def test_no_panel_of_the_scene_background():
+    img = np.full((200, 300, 3), 255, np.uint8)
+    assert shots.panel_share(img).box is None
+
+
+def test_tab_titles_are_the_runs_of_ink_in_the_first_band_right_of_the_border():
+    img = viewer()
+    img[40:52, 20:60] = 30  # the left panel's own text, left of the border
+    for x0, x1 in ((110, 150), (170, 230), (250, 290)):
+        img[44:56, x0:x0 + 8] = 60  # icon
+        img[44:56, x0 + 12:x1] = 40  # name (letters closer than `gap`)
+    img[70:80, 110:400] = 30  # the views' titles below the tab bar
+    assert shots.tab_titles(img) == [(129, 50), (199, 50), (269, 50)]
