@@ -60,6 +60,8 @@ GRID_COLOR = (90, 90, 90)
 COLOR_TOL = 12.0  # RGB distance still counted as background / grid (antialiasing, dithering)
 MIN_SHARE = 0.01
 DEFAULT_TABS = ("Training", "Evaluation", "Probes", "Log")
+TAB_BAR_BOTTOM = 70  # px: the viewer's top bar and tab bar end above this row (1600x1000)
+CLICK_TRIES = 4
 
 CHROMIUM_FLAGS = [  # what works on a closed network without a GPU
     "--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--no-first-run",
@@ -150,11 +152,14 @@ class Browser:
             self.proc.wait(timeout=20)
             shutil.rmtree(self.profile, ignore_errors=True)
 
-    def click(self, x: float, y: float) -> None:
+    def click(self, x: float, y: float, pause: float = 1.5) -> None:
+        """Moves to (x, y), then presses and releases the left button, `pause` s apart (the
+        viewer must have drawn a frame with the pointer over the title: on a loaded machine
+        a frame takes seconds, and a click sent at once is lost)."""
         for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
             extra = {} if kind == "mouseMoved" else {"button": "left", "clickCount": 1}
             self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, **extra)
-            time.sleep(0.2)
+            time.sleep(pause)
 
 
 def decode(png: bytes) -> np.ndarray:
@@ -364,13 +369,22 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.time()
             if i == 0:
                 png = settled(browser, args.min_wait, args.timeout, args.still)
-            else:
+                # Where the titles are, before any is selected (a selected one is drawn on a
+                # blue button that runs into its neighbours); they stay put when tabs change.
                 titles = tab_titles(decode(png))
-                if len(titles) < len(names):
+                if names is not None and len(titles) < len(names):
                     raise ToolError(f"found {len(titles)} tab titles in the tab bar, expected "
-                                    f"{len(names)} ({', '.join(names)}) in the shot of "
-                                    f"{shots[i - 1]}")
-                browser.click(*titles[i])
+                                    f"{len(names)} ({', '.join(names)}) in the shot of {name}")
+            else:
+                below = decode(png)[TAB_BAR_BOTTOM:]
+                for attempt in range(CLICK_TRIES):  # until the picture under the tab bar changes
+                    browser.click(*titles[i], pause=1.5 * (attempt + 1))
+                    time.sleep(3.0 * (attempt + 1))
+                    if not np.array_equal(decode(browser.screenshot())[TAB_BAR_BOTTOM:], below):
+                        break
+                else:
+                    raise ToolError(f"clicking {name}'s title at {titles[i]} changed nothing "
+                                    f"({CLICK_TRIES} tries)")
                 png = settled(browser, args.tab_wait, args.timeout, args.still)
             share = panel_share(decode(png))
             verdict = ""
