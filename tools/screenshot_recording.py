@@ -2,7 +2,7 @@ r"""Looks at a run's recordings the way a user does, tab by tab, and measures th
 
   python tools/screenshot_recording.py RUN --out=shots/            # a run's recording-*.rrd
   python tools/screenshot_recording.py ep.mcap --out=shots/        # an MCAP episode in Rerun
-  python tools/screenshot_recording.py RUN --min_share=0.01 --size=1600x1000
+  python tools/screenshot_recording.py RUN --min_share=0.003 --size=1600x1000
 
 It serves the files as a user opens them (`rerun --serve-web FILES`, the rerun-sdk's CLI:
 nothing added, no blueprint sent), opens Rerun's web viewer in headless Chromium (Debian's
@@ -17,9 +17,10 @@ background colour, and the share of its pixels that are neither that background 
 grid drawn over it (a colour on the line from the background to the grid's colour), i.e.
 the share that differs from an empty grid. It prints one line per tab; a run's Evaluation
 tab whose share is below `--min_share` (or that has no 3D panel) makes the exit status 1.
-The default, 0.01, lies between what the recordings before issue 43's framing change gave
-(walker-walk at commit 9dc1df1: the body a few pixels wide, 0.0001 of the panel) and
-today's (several percent; docs/recordings/tasks/README.md).
+The default, 0.003, lies between what a recording from before issue 43's framing change
+gives (walker-walk at commit 9dc1df1: the automatic eye frames the 500 m floor, the body is
+a few pixels wide, 0.0003 of the panel) and today's (0.012 on cheetah-run and Gymnasium's
+HalfCheetah, the thinnest bodies; every task in docs/recordings/tasks/README.md).
 
 Needs: `apt-get install chromium` (the tool says so if it is missing). Slow on a 2-core CPU
 machine (the viewer is software-rendered): see docs/recordings/tasks/README.md for measured
@@ -58,7 +59,7 @@ if ROOT not in sys.path:
 SCENE_BACKGROUND = (205, 210, 218)
 GRID_COLOR = (90, 90, 90)
 COLOR_TOL = 12.0  # RGB distance still counted as background / grid (antialiasing, dithering)
-MIN_SHARE = 0.01
+MIN_SHARE = 0.003
 DEFAULT_TABS = ("Training", "Evaluation", "Probes", "Log")
 TAB_BAR_BOTTOM = 70  # px: the viewer's top bar and tab bar end above this row (1600x1000)
 CLICK_TRIES = 4
@@ -383,8 +384,11 @@ def main(argv: list[str] | None = None) -> int:
                     if not np.array_equal(decode(browser.screenshot())[TAB_BAR_BOTTOM:], below):
                         break
                 else:
+                    stuck = os.path.join(args.out, f"{name.lower()}-not-reached.png")
+                    with open(stuck, "wb") as f:
+                        f.write(browser.screenshot())
                     raise ToolError(f"clicking {name}'s title at {titles[i]} changed nothing "
-                                    f"({CLICK_TRIES} tries)")
+                                    f"({CLICK_TRIES} tries; the page as it stayed: {stuck})")
                 png = settled(browser, args.tab_wait, args.timeout, args.still)
             share = panel_share(decode(png))
             verdict = ""
