@@ -239,5 +239,21 @@ def get_config(domain: str = "cheetah", task: str = "run",
     c.logging.probes = config_dict.ConfigDict()
     c.logging.probes.num = 4  # 0: off
     c.logging.probes.every_evals = 1
+    # TensorBoard (requirements-extras.txt): <workdir>/tensorboard/, the scalars of
+    # metrics.jsonl/evals.jsonl on the step axis (clock/frame, clock/update beside them), the
+    # config as hyperparameters; a resumed run continues the same logdir.
+    c.logging.tensorboard = config_dict.ConfigDict()
+    c.logging.tensorboard.enabled = False
+    c.logging.tensorboard.video = True  # rendered evaluation frames as an animated GIF
+    # Weights & Biases (requirements-extras.txt): the same scalars at step=<policy step>,
+    # frame and update beside them, the config; its files in <workdir>/wandb/, the run id in
+    # <workdir>/wandb-run-id, so a resumed run continues the same W&B run.
+    c.logging.wandb = config_dict.ConfigDict()
+    c.logging.wandb.enabled = False
+    c.logging.wandb.project = "ira"
+    c.logging.wandb.entity = placeholder(str)  # None: your default entity
+    # online | offline (no network: `wandb sync <workdir>/wandb/offline-run-*` later) | disabled
+    c.logging.wandb.mode = "online"
+    c.logging.wandb.video = True  # rendered evaluation frames as an MP4
 
     return c

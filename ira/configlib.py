@@ -109,6 +109,10 @@ ADDED_KEYS: dict[str, Any] = {
     "mbpo.log_var_bound_coef": 0.01, "mbpo.model_train_freq": 250,
     "mbpo.rollout_batch_size": 100_000, "mbpo.rollout_schedule": [20, 150, 1, 1],
     "mbpo.epoch_length": 1000, "mbpo.model_retain_epochs": 1, "mbpo.real_ratio": 0.05,
+    # The TensorBoard and W&B sinks (off before them).
+    "logging.tensorboard.enabled": False, "logging.tensorboard.video": True,
+    "logging.wandb.enabled": False, "logging.wandb.project": "ira",
+    "logging.wandb.entity": None, "logging.wandb.mode": "online", "logging.wandb.video": True,
 }
 
 _CHOICES = {

@@ -10,13 +10,17 @@ makes each one a no-op), so the loop never knows which sinks exist:
 - `text(clock, message)`: a line for humans;
 - `progress(clock, status)`: where the run is, about twice a second (the console's bar);
   `status` has the last evaluation return and the score so far (None before any);
-- `flush()` / `close()`; `position()` / `truncate(position)` for exact resume.
+- `flush()` / `close()`; `position()` / `truncate(position)` for exact resume;
+  `resumed(position)` after every sink was truncated on resume (the checkpoint's position of
+  this sink, None when it was not on then): `metrics.jsonl` / `evals.jsonl` then hold exactly
+  the rows up to the checkpoint (`jsonl_history`), which a sink that lost them may log again.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import heapq
 import json
 import os
 import sys
@@ -94,6 +98,8 @@ class Sink:
 
     def truncate(self, position: Any) -> None: ...
 
+    def resumed(self, position: Any) -> None: ...
+
 
 def to_float(value: Any) -> float:
     if isinstance(value, torch.Tensor):
@@ -141,6 +147,28 @@ class Logger:
         for s in self.sinks:
             if type(s).__name__ in positions:
                 s.truncate(positions[type(s).__name__])
+        for s in self.sinks:
+            s.resumed(positions.get(type(s).__name__))
+
+
+def jsonl_history(workdir: str) -> list[tuple[Clock, dict[str, float]]]:
+    """The rows of `metrics.jsonl` and `evals.jsonl` as (clock, values), merged in step order
+    (rows of one step in file order, the metrics first); non-finite values back as floats."""
+
+    def rows(name: str):
+        path = os.path.join(workdir, name)
+        if not os.path.exists(path):
+            return []
+        out = []
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                r = json.loads(line)
+                clock = Clock(r.pop("step"), r.pop("frame"), r.pop("update"), r.pop("wall"))
+                out.append((clock, {k: float(v) for k, v in r.items()}))
+        return out
+
+    return list(heapq.merge(rows("metrics.jsonl"), rows("evals.jsonl"),
+                            key=lambda row: row[0].step))
 
 
 class JsonlSink(Sink):

@@ -133,7 +133,8 @@ def _check_writable(workdir: str) -> None:
 
 
 _RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "metrics.jsonl", "evals.jsonl",
-              "config.json", "meta.json", "summary.json", "recording.rrd", "mcap", "recordings")
+              "config.json", "meta.json", "summary.json", "recording.rrd", "mcap", "recordings",
+              "tensorboard", "wandb", "wandb-run-id")
 
 
 def _move_aside(workdir: str) -> str | None:
@@ -188,8 +189,14 @@ def _main(trainer_box: list) -> None:
         detail = str(e).strip().splitlines()[-1].strip()
         _fail(f"cannot load the config file ({detail}): pass an existing file such as "
               "--config=configs/cheetah.py")
-    lc = loaded.logging
-    if lc.render.enabled and (lc.rerun.enabled or lc.mcap.enabled):
+    from ira.sinks import settings as sink_settings
+
+    try:
+        logging_settings = sink_settings.read(loaded)
+        sink_settings.check_installed(logging_settings)
+    except configlib.ConfigError as e:
+        _fail(str(e))
+    if logging_settings.wants_images:
         from ira.sinks.render import ensure_backend  # must run before dm_control is imported
 
         try:

@@ -10,6 +10,7 @@ freeze() {  # the environment's packages, pinned, as the lock lists them (torch'
 }
 reqs=(-r requirements.txt)
 [ -f requirements-cluster.txt ] && reqs+=(-r requirements-cluster.txt)
+[ -f requirements-extras.txt ] && reqs+=(-r requirements-extras.txt)
 if [ "${1:-}" = "--check" ]; then
   if ! diff <(grep -v '^#' requirements.lock | sort -f) <(freeze .venv/bin/python); then
     echo "error: .venv differs from requirements.lock (< lock, > installed): run tools/lock.sh" \

@@ -152,21 +152,11 @@ def cmd_export(args) -> None:
     frames, fps = frames_of(read(path))
     fps = args.fps or fps
     ext = os.path.splitext(args.out)[1].lower()
-    if ext == ".gif":
-        from PIL import Image
-
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(args.out, save_all=True, append_images=images[1:],
-                       duration=max(20, round(1000 / fps)), loop=0)
-    elif ext == ".mp4":
-        import imageio.v2 as imageio
-
-        with imageio.get_writer(args.out, fps=fps, codec="libx264", quality=7,
-                                macro_block_size=8) as w:
-            for f in frames:
-                w.append_data(f)
-    else:
+    if ext not in (".gif", ".mp4"):
         raise ToolError(f"--out={args.out}: give a .gif or .mp4 file name")
+    from ira.sinks import video
+
+    (video.write_gif if ext == ".gif" else video.write_mp4)(args.out, frames, fps)
     print(f"wrote {len(frames)} frames at {fps:.1f} fps to {args.out}")
 
 

@@ -1,9 +1,10 @@
 """Builds the logger and its sinks from the config's `logging` section.
 
 Sinks: console (progress bar and summary lines), metrics files (`metrics.jsonl`,
-`evals.jsonl`), Rerun (`recording-<segment>.rrd`) and MCAP (`mcap/eval-<step>-<i>.mcap`).
-The evaluation hooks (`ira/sinks/hooks.py`) feed the last two with rendered frames, body
-poses and retrieval probes. Nothing here imports dm_control: rendering's GL backend is
+`evals.jsonl`), Rerun (`recording-<segment>.rrd`), MCAP (`mcap/eval-<step>-<i>.mcap`) and,
+off by default (requirements-extras.txt), TensorBoard (`tensorboard/`) and W&B (`wandb/`).
+The evaluation hooks (`ira/sinks/hooks.py`) feed them with rendered frames, body poses and
+retrieval probes. Nothing here imports dm_control: rendering's GL backend is
 settled first (`ira/sinks/render.py`).
 """
 
@@ -62,6 +63,17 @@ def build(config, workdir: str, seed: int, start_step: int = 0):
 
         sinks.append(McapSink(workdir, s.mcap_chunk_size, s.mcap_compression,
                               s.render.jpeg_quality, context=hooks, run_metadata=meta))
+    if s.tensorboard.enabled:
+        from ira.sinks.tensorboard_sink import TensorBoardSink
+
+        sinks.append(TensorBoardSink(workdir, config.to_dict(), s.tensorboard.video,
+                                     context=hooks))
+    if s.wandb.enabled:
+        from ira.sinks.wandb_sink import WandbSink
+
+        group = f"{config.env.domain}-{config.env.task}/{config.algorithm}"
+        sinks.append(WandbSink(workdir, s.wandb, config.to_dict(), name=f"{group}/seed{seed}",
+                               group=group, context=hooks))
     for note in notes:  # console only: on resume the other sinks are not truncated yet
         sinks[0].text(Clock(start_step, 0, 0), note)
     return Logger(sinks), hooks
