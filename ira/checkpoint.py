@@ -102,6 +102,15 @@ def load(workdir: str) -> dict[str, Any]:
     raise CheckpointError(f"checkpoint {path} is {problem}: {hint}")
 
 
+def load_file(path: str) -> dict[str, Any]:
+    """A checkpoint file given by its path (tools); `CheckpointError` when it is unusable."""
+    try:
+        return _read(path)
+    except ValueError as e:
+        raise CheckpointError(f"{path} is {e}: pass a run directory or its checkpoint.pt "
+                              f"(or {PREVIOUS})") from None
+
+
 # ---------------------------------------------------------------- RNG states as plain data
 def _plain(value: Any) -> Any:
     """numpy arrays -> tensors, tuples -> lists, recursively (weights_only-safe)."""

@@ -139,14 +139,15 @@ def foxglove_schema(message_class) -> bytes:
 
 class McapSink(Sink):
     def __init__(self, workdir: str, chunk_size: int, compression: str, jpeg_quality: int,
-                 context, run_metadata: dict[str, str]):
+                 context, run_metadata: dict[str, str], directory: str | None = None):
         """context: an object whose `.control_timestep` (seconds per frame) is known by the
         time an episode arrives, and whose `.scene` (a `scene.Scene` or None) describes the
-        model (the evaluation hooks); run_metadata: str -> str.
+        model (the evaluation hooks); run_metadata: str -> str; directory: write the files
+        there instead of <workdir>/mcap (tools/evaluate.py).
 
         Raises UnwritableDirError when mcap/ cannot be created or written (checked here, at
         start-up, not at the first evaluation), OSError(ENOSPC) on a full disk."""
-        self.dir = os.path.join(workdir, "mcap")
+        self.dir = directory or os.path.join(workdir, "mcap")
         check_writable(self.dir)
         self.chunk_size, self.compression = chunk_size, compression
         self.jpeg_quality = jpeg_quality
