@@ -277,6 +277,29 @@ def _check_finite(config: config_dict.ConfigDict) -> None:
                               f"--config.{path}")
 
 
+def ranking_bytes(config: config_dict.ConfigDict) -> int:
+    """About the memory one update's ranking needs: the target critics' pass over the B x k
+    (state, neighbour) rows holds, per row, a layer's input and output for each of the E
+    critics: B x k x E x 2 x max(hidden) float32s (obs and actions of the rows aside)."""
+    a = config.agent
+    critics = a.num_critics or 2
+    return a.batch_size * config.ira.k * critics * 2 * max(a.hidden) * 4
+
+
+def _check_ranking_memory(config: config_dict.ConfigDict) -> None:
+    """Refuses a k whose ranking cannot fit in half of this machine's memory."""
+    import psutil
+
+    need, total = ranking_bytes(config), psutil.virtual_memory().total
+    if need > total / 2:
+        raise ConfigError(
+            f"ira.k={config.ira.k} cannot run here: each update ranks agent.batch_size x k = "
+            f"{config.agent.batch_size * config.ira.k} (state, neighbour) pairs through the "
+            f"target critics, ~{need / 2**30:.0f} GiB (B x k x critics x 2 x max(hidden) x 4 "
+            f"bytes), more than half of this machine's {total / 2**30:.0f} GiB: lower "
+            "--config.ira.k (the paper's is 10; the time per update grows with k too)")
+
+
 def validate(config: config_dict.ConfigDict) -> None:
     spec = spec_of(config)
     from ira import envs
@@ -325,6 +348,7 @@ def validate(config: config_dict.ConfigDict) -> None:
         if k + 1 > n:
             raise ConfigError(f"ira.k={k} needs an action buffer of at least k+1 actions, but "
                               f"ira.buffer_size={n}: raise --config.ira.buffer_size")
+        _check_ranking_memory(config)
     if spec.learner == "alh":
         _validate_alh(config)
     elif spec.learner == "sac":

@@ -241,8 +241,11 @@ class ConsoleSink(Sink):
             from tqdm import tqdm
 
             tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+            # miniters=1: tqdm would otherwise tune how many steps pass between redraws in
+            # the fast random phase (hundreds) and then freeze for seconds once learning
+            # slows the steps down; mininterval alone keeps the redraws to ~2 a second.
             self.bar = tqdm(total=total_steps, initial=initial_step, unit="step",
-                            dynamic_ncols=True, file=self.stream,
+                            dynamic_ncols=True, file=self.stream, miniters=1,
                             mininterval=0.5 if tty else 60.0,
                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}] "
                                        "{postfix}")
@@ -314,6 +317,23 @@ class ConsoleSink(Sink):
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def print_line(message: str, stream=None, final: bool = False) -> None:
+    """Prints one line on stderr (or `stream`) without gluing it to a progress bar that is
+    up: through tqdm.write (the bar is cleared and redrawn below the line), or, with
+    `final` (the process is about to exit), after closing the bars, so the line comes last."""
+    stream = stream or sys.stderr
+    tqdm_module = sys.modules.get("tqdm")
+    bars = list(getattr(getattr(tqdm_module, "tqdm", None), "_instances", ()) or ())
+    if not bars:
+        print(message, file=stream, flush=True)
+    elif final:
+        for bar in bars:
+            bar.close()
+        print(message, file=stream, flush=True)
+    else:
+        tqdm_module.tqdm.write(message, file=stream)
 
 
 def _duration(seconds: float) -> str:

@@ -84,6 +84,7 @@ class Trainer:
         self._last_checkpoint_time = time.monotonic()
         self._stop_signal: int | None = None
         self._last_progress = 0.0
+        self._retrieving = False  # the action buffer holds more than k (said once in the log)
 
     def _build_learner(self, obs_dim: int, act_dim: int) -> None:
         """The replay buffer, IRA's action buffer and index, and the off-policy learner
@@ -157,6 +158,8 @@ class Trainer:
         c = self.config
         if self.state.step <= c.start_steps:
             return
+        if self.action_buffer is not None and not self._retrieving:
+            self._note_retrieval()
         for _ in range(c.updates_per_step):
             want = (self.agent.num_updates + 1) % c.log_every == 0
             metrics = self.agent.update(self._sample_batch(), want)
@@ -164,6 +167,16 @@ class Trainer:
                 self._log_train(metrics)
             faults.kill_if("update")
             faults.signal_if("update")
+
+    def _note_retrieval(self) -> None:
+        """One log line when the retrieval terms start acting (the explored-action buffer
+        holds more than k actions); until then the updates are TD3's."""
+        k, size = self.config.ira.k, self.action_buffer.size
+        if size <= k or self.agent.num_updates < self.config.ira.warmup_updates:
+            return
+        self._retrieving = True
+        self.logger.text(self.clock(), f"retrieval starts at step {self.state.step}: the "
+                         f"action buffer holds {size} > k = {k} actions")
 
     def _sample_batch(self):
         """The minibatch of one update (MBPO's trainer mixes in model data)."""
@@ -360,6 +373,7 @@ class Trainer:
             self.replay.load_state_dict(state["replay"])
         if self.action_buffer is not None:
             self.action_buffer.load_state_dict(state["action_buffer"])
+            self._retrieving = self.action_buffer.size > self.config.ira.k
         self._obs = None
         if state.get("episode") is not None:
             self._replay_episode(state["episode"])

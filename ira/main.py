@@ -12,7 +12,6 @@ resumes it (pass --fresh to start over; the old files are moved aside, never del
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import sys
 import time
@@ -36,12 +35,27 @@ _FRESH = flags.DEFINE_bool("fresh", False, "Start over even if the workdir holds
                            "(existing files are moved to <workdir>/previous-<time>/).")
 
 
+# dm_control seeds its tasks' RandomState (unsigned 32-bit) with the seed and, for the
+# evaluation environment, the seed + loop.EVAL_SEED_OFFSET (10000).
+MAX_SEED = 2**32 - 1 - 10_000
+
+
 class UsageError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
 
 
+def _say(message: str, final: bool = False) -> None:
+    """A line on stderr, printed through the progress bar when one is up (not glued to it);
+    `final`: the process exits next, so the bar is closed first and the line comes last."""
+    logger = sys.modules.get("ira.logger")  # not imported yet: no bar, and no torch import
+    if logger is None:
+        print(message, file=sys.stderr, flush=True)
+    else:
+        logger.print_line(message, final=final)
+
+
 def _fail(message: str, status: int = 2) -> None:
-    print(f"error: {message}", file=sys.stderr, flush=True)
+    _say(f"error: {message}", final=True)
     sys.exit(status)
 
 
@@ -98,8 +112,8 @@ def _install_stop_handlers(trainer_box: list) -> None:
         if trainer is None:
             raise _StopNow(signum)
         trainer.request_stop(signum)
-        print(f"\n{signal.Signals(signum).name}: writing a checkpoint after this step (again to "
-              "quit at once; the last checkpoint stays intact)", file=sys.stderr, flush=True)
+        _say(f"{signal.Signals(signum).name}: writing a checkpoint after this step (again to "
+             "quit at once; the last checkpoint stays intact)")
         signal.signal(signal.SIGINT, second)
         signal.signal(signal.SIGTERM, second)
 
@@ -137,19 +151,34 @@ _RUN_FILES = ("checkpoint.pt", "checkpoint.prev.pt", "metrics.jsonl", "evals.jso
               "tensorboard", "wandb", "wandb-run-id")
 
 
+def _is_empty_dir(path: str) -> bool:
+    return os.path.isdir(path) and not os.path.islink(path) and not os.listdir(path)
+
+
 def _move_aside(workdir: str) -> str | None:
-    present = [n for n in os.listdir(workdir) if n in _RUN_FILES or n.startswith("recording")]
+    """Moves an earlier run's files into previous-<time>/; empty directories (an mcap/
+    made for a run that never recorded) are no earlier run's files and stay. On a failure
+    everything moved so far goes back and no previous-<time>/ is left behind."""
+    present = [n for n in os.listdir(workdir) if (n in _RUN_FILES or n.startswith("recording"))
+               and not _is_empty_dir(os.path.join(workdir, n))]
     if not present:
         return None
     dest = os.path.join(workdir, time.strftime("previous-%Y%m%d-%H%M%S"))
+    moved: list[str] = []
     try:
         os.makedirs(dest)
         for name in present:
-            shutil.move(os.path.join(workdir, name), os.path.join(dest, name))
+            os.rename(os.path.join(workdir, name), os.path.join(dest, name))  # no copying
+            moved.append(name)
     except OSError as e:
-        raise UsageError(f"cannot move the previous run's files in {workdir} aside "
-                         f"({e.strerror}: {e.filename}): make them writable, or pass another "
-                         "--workdir") from None
+        for name in reversed(moved):
+            os.rename(os.path.join(dest, name), os.path.join(workdir, name))
+        if os.path.isdir(dest) and not os.listdir(dest):
+            os.rmdir(dest)
+        raise UsageError(f"cannot move the previous run's {os.path.basename(e.filename or '')} "
+                         f"in {workdir} aside into previous-<time>/ ({e.strerror}): make it "
+                         "writable (or a plain directory, not a mount point), or pass another "
+                         "--workdir; nothing was moved") from None
     return dest
 
 
@@ -162,7 +191,7 @@ def main(argv: list[str]) -> None:
     except (_StopNow, KeyboardInterrupt) as e:
         signum = e.signum if isinstance(e, _StopNow) else signal.SIGINT
         note = trainer_box[0].checkpoint_note() if trainer_box else "nothing was trained yet"
-        print(f"\nstopped at once: {note}", file=sys.stderr, flush=True)
+        _say(f"stopped at once: {note}", final=True)
         sys.exit(_EXIT_STATUS[signum])
 
 
@@ -171,6 +200,9 @@ def _main(trainer_box: list) -> None:
 
     if not flags.FLAGS["verbosity"].present:
         logging.set_verbosity(logging.ERROR)  # dm_control's model-compiler deprecation notes
+    if not 0 <= _SEED.value <= MAX_SEED:
+        _fail(f"--seed={_SEED.value} is out of range: pass a seed in 0..{MAX_SEED} (the "
+              "environments are seeded with it and with it + 10000, unsigned 32-bit)")
     import torch
 
     from ira import checkpoint as ckpt
@@ -291,13 +323,17 @@ def _main(trainer_box: list) -> None:
     except Interrupted as e:
         logger.close()
         clock = trainer.clock()
-        print(f"stopped at step {clock.step} (frame {clock.frame}) with a checkpoint: resume "
-              f"with {resume}", file=sys.stderr, flush=True)
+        _say(f"stopped at step {clock.step} (frame {clock.frame}) with a checkpoint: resume "
+             f"with {resume}", final=True)
         sys.exit(_EXIT_STATUS[e.signum])
     except OSError as e:
         if e.errno == 28:  # ENOSPC
-            _fail(f"the disk holding {workdir} is full: free space and rerun the same command "
-                  "to resume from the last checkpoint", status=4)
+            if ckpt.exists(workdir):
+                then = "rerun the same command to resume from the last checkpoint"
+            else:
+                then = ("no checkpoint was written yet, so rerunning the same command starts "
+                        "the run over (the files written so far are moved to previous-<time>/)")
+            _fail(f"the disk holding {workdir} is full: free space, then {then}", status=4)
         raise
     finally:
         if trainer is not None:

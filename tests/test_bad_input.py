@@ -165,3 +165,72 @@ def test_files_that_cannot_be_moved_aside_are_one_error(tmp_path, monkeypatch):
     with pytest.raises(main.UsageError, match="cannot move the previous run's files") as e:
         main._move_aside(str(tmp_path))
     assert "\n" not in str(e.value) and "--workdir" in str(e.value)
+
+
+def test_full_disk_before_the_first_checkpoint_says_a_rerun_starts_over(tmp_path):
+    workdir = tmp_path / "run"
+    p = run_binary([*TD3, f"--workdir={workdir}", *flag_overrides(num_steps=300)],
+                   env={"IRA_FAULT": "disk_full:1"})
+    assert p.returncode == 4
+    line = one_error_line(p)
+    assert "no checkpoint was written yet" in line and "starts the run over" in line
+    assert "resume from the last checkpoint" not in line
+    assert not (workdir / "checkpoint.pt").exists()
+
+
+def _ro_mount(path):
+    """A read-only bind mount of `path` (root ignores permission bits); False if refused."""
+    import subprocess
+
+    return subprocess.run(["mount", "--bind", "-o", "ro", str(path), str(path)],
+                          capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("earlier", [False, True])
+def test_read_only_mcap_in_a_fresh_workdir(tmp_path, earlier):
+    """An empty read-only mcap/ is no earlier run's file: the MCAP sink's own line, nothing
+    written; one holding an earlier run's episode cannot be moved aside: that line, and
+    nothing is moved (no empty previous-<time>/)."""
+    import subprocess
+
+    workdir = tmp_path / "run"
+    mcap = workdir / "mcap"
+    mcap.mkdir(parents=True)
+    if earlier:
+        (mcap / "eval-000000100-00.mcap").write_bytes(b"an earlier episode")
+        (workdir / "metrics.jsonl").write_text('{"step": 1}\n')
+    if not _ro_mount(mcap):
+        pytest.skip("cannot make a read-only bind mount here (needs root and mount)")
+    try:
+        p = run_binary([*TD3, f"--workdir={workdir}", *flag_overrides(num_steps=200)])
+    finally:
+        subprocess.run(["umount", str(mcap)], check=True)
+    assert p.returncode == 2
+    line = one_error_line(p)
+    if earlier:
+        assert "cannot move the previous run's mcap" in line and "nothing was moved" in line
+        assert (workdir / "metrics.jsonl").read_text() == '{"step": 1}\n'
+        assert (mcap / "eval-000000100-00.mcap").exists()
+    else:
+        assert "cannot write MCAP episodes" in line and "Read-only file system" in line
+        assert not (workdir / "metrics.jsonl").exists()
+    assert not [n for n in os.listdir(workdir) if n.startswith("previous-")]
+
+
+@pytest.mark.parametrize("seed", ["-5", str(2**32), str(2**32 - 10_000)])
+def test_a_seed_out_of_range_is_refused_before_anything_is_written(tmp_path, seed):
+    p = run_binary([*TD3, f"--workdir={tmp_path / 'run'}", f"--seed={seed}",
+                    *flag_overrides(num_steps=200)])
+    assert p.returncode == 2
+    assert f"--seed={seed} is out of range" in one_error_line(p)
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_largest_seed_runs():
+    from ira import envs, main
+
+    from .helpers import resolved, tiny_config
+
+    assert main.MAX_SEED + 10_000 == 2**32 - 1
+    envs.make(resolved(tiny_config("td3")).env, main.MAX_SEED + 10_000).reset()

@@ -154,3 +154,22 @@ def test_every_config_field_is_read_by_the_code(tmp_path):
         logger.close()
     missing = sorted(set(configlib.leaf_paths(base.get_config())) - seen)
     assert not missing, f"config fields never read: {missing}"
+
+
+def test_a_k_whose_ranking_cannot_fit_is_refused_with_its_estimate(monkeypatch):
+    import collections
+
+    import psutil
+
+    memory = collections.namedtuple("memory", "total available")
+    monkeypatch.setattr(psutil, "virtual_memory", lambda: memory(16 * 2**30, 8 * 2**30))
+    c = base.get_config(algorithm="ira")
+    c.ira.k, c.ira.buffer_size = 100_000, 200_000
+    # 256 x 100000 pairs x 2 critics x 2 x 256 x 4 bytes = 97.7 GiB
+    assert configlib.ranking_bytes(configlib.resolve(base.get_config(algorithm="ira"))) \
+        == 256 * 10 * 2 * 2 * 256 * 4
+    with pytest.raises(ConfigError, match=r"ira.k=100000 cannot run here: .* ~98 GiB .* "
+                                          r"half of this machine's 16 GiB: lower --config.ira.k"):
+        configlib.resolve(c)
+    c.ira.k = 1000  # 0.98 GiB: runs (slowly)
+    configlib.resolve(c)

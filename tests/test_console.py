@@ -33,3 +33,40 @@ def test_rate_window_forgets_old_samples():
         t += 10.0
         sink.advance(step, now=t)
     assert abs(sink.rate() - 1.0) < 0.05
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_the_bar_keeps_redrawing_after_the_fast_random_phase():
+    """tqdm's self-tuned miniters, learnt in the random phase (hundreds of steps between
+    redraws), froze the bar for ~10 s at a time once learning slowed the steps down."""
+    stream = _Terminal()
+    sink = ConsoleSink(total_steps=100_000, stream=stream, start_steps=5_000)
+    now = [sink.bar.last_print_t]
+    sink.bar._time = lambda: now[0]  # tqdm's clock, simulated (no wall-clock waits)
+    for step in range(50, 5_001, 50):  # 5000 random steps in half a second
+        now[0] += 0.005
+        sink.advance(step, now=now[0])
+    before = stream.getvalue().count("\r")
+    for step in range(5_001, 5_101):  # then 10 learning steps a second for 10 s
+        now[0] += 0.1
+        sink.advance(step, now=now[0])
+    assert stream.getvalue().count("\r") - before >= 15  # about every 0.5 s
+    sink.close()
+
+
+def test_lines_print_through_the_bar():
+    from ira.logger import print_line
+
+    stream = _Terminal()
+    sink = ConsoleSink(total_steps=100, stream=stream)
+    sink.advance(10)
+    sink.bar.refresh()
+    print_line("error: the disk is full", stream=stream, final=True)
+    out = stream.getvalue()
+    assert "\nerror: the disk is full\n" in out or out.endswith("error: the disk is full\n")
+    assert not out.rstrip("\n").split("\n")[-1].startswith("\r")  # the bar is not after it
+    assert "step]error" not in out and "|error" not in out

@@ -209,3 +209,41 @@ def test_retrieved_a_opt_is_the_neighbour_with_the_best_target_q():
     assert torch.allclose(q, out["target_q"], atol=1e-6)
     best = out["target_q"].argmax(1)
     assert torch.equal(out["a_opt"], out["neighbours"][torch.arange(4), best])
+
+
+def test_the_log_says_once_when_retrieval_starts(tmp_path):
+    """IRA's terms act once the explored-action buffer holds more than k actions: one log
+    line at the first learning step (here 101: k = 4 is reached in the random phase), and
+    none again after a resume."""
+    from ira import configlib, sinks
+    from ira.logger import Sink
+    from ira.loop import Trainer
+
+    from .helpers import tiny_config
+
+    class Lines(Sink):
+        def __init__(self):
+            self.lines = []
+
+        def text(self, clock, message):
+            self.lines.append((clock.step, message))
+
+    def run(num_steps):
+        cfg = configlib.resolve(tiny_config("ira", num_steps=num_steps, **{
+            "logging.rerun.enabled": False, "logging.mcap.enabled": False}))
+        logger, hooks = sinks.build(cfg, str(tmp_path), seed=0)
+        lines = Lines()
+        logger.sinks.append(lines)
+        trainer = Trainer(cfg, str(tmp_path), 0, "cpu", logger, hooks)
+        from ira import checkpoint
+
+        if checkpoint.exists(str(tmp_path)):
+            trainer.load_checkpoint(checkpoint.load(str(tmp_path)))
+        trainer.run()
+        trainer.close()
+        logger.close()
+        return [(s, m) for s, m in lines.lines if m.startswith("retrieval starts")]
+
+    assert run(150) == [(101, "retrieval starts at step 101: the action buffer holds 101 > "
+                              "k = 4 actions")]
+    assert run(200) == []  # resumed at 150

@@ -33,6 +33,10 @@ def build(config, workdir: str, seed: int, start_step: int = 0):
     from ira.sinks.hooks import EvalHooks
 
     s = settings_lib.read(config)
+    if s.mcap:  # an unwritable mcap/ fails before any file is opened
+        from ira.sinks.mcap_sink import check_writable
+
+        check_writable(os.path.join(workdir, "mcap"))
     sinks = [
         ConsoleSink(config.num_steps, start_step, progress=s.progress, every=s.console_every,
                     start_steps=config.start_steps),
