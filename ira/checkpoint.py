@@ -9,6 +9,7 @@ which accepts only tensors and plain containers, and turns any failure into
 
 from __future__ import annotations
 
+import json
 import os
 import random
 from typing import Any
@@ -78,7 +79,41 @@ def _read(path: str) -> dict[str, Any]:
     missing = [k for k in REQUIRED_KEYS if k not in state]
     if missing:
         raise ValueError(f"not an ira checkpoint (no {', '.join(missing)})")
+    wrong = _wrong_types(state)
+    if wrong:
+        raise ValueError(f"not an ira checkpoint ({'; '.join(wrong)})")
     return state
+
+
+# What each field holds: a type (or types) per key, for the top level and the run counters.
+_TYPES = {"format": int, "config": str, "config_raw": str, "run": dict, "agent": dict,
+          "replay": (dict, type(None)), "rng": dict}
+_RUN_TYPES = {"step": int, "frame": int, "episode": int, "evals": list,
+              "wall_offset": (int, float)}
+
+
+def _wrong_types(state: dict[str, Any]) -> list[str]:
+    """Fields whose type is not what `Trainer.save_checkpoint` writes, as "<key> is a <type>"."""
+    def check(d: dict, types: dict, prefix: str = "") -> list[str]:
+        out = []
+        for key, want in types.items():
+            value = d.get(key)
+            if isinstance(value, bool) or not isinstance(value, want):
+                out.append(f"{prefix}{key} is a {type(value).__name__}")
+        return out
+
+    wrong = check(state, _TYPES)
+    for key in ("config", "config_raw"):
+        if isinstance(state[key], str):
+            try:
+                parsed = json.loads(state[key])
+            except ValueError:
+                parsed = None
+            if not isinstance(parsed, dict):
+                wrong.append(f"{key} is not a JSON object")
+    if isinstance(state["run"], dict):
+        wrong += check(state["run"], _RUN_TYPES, "run.")
+    return wrong
 
 
 def load(workdir: str) -> dict[str, Any]:

@@ -1,8 +1,11 @@
-r"""Trains one agent on one dm_control task.
+r"""Trains one agent on one dm_control (or Gymnasium MuJoCo) task.
 
-  python -m ira.main --config=configs/cheetah.py                 # IRA on cheetah-run
-  python -m ira.main --config=configs/cheetah.py:td3 --seed=1    # TD3 (any algorithm name)
-  python -m ira.main --config=configs/walker.py --config.ira.k=5 --config.num_steps=100000
+  ./run python -m ira.main --config=configs/cheetah.py                 # IRA on cheetah-run
+  ./run python -m ira.main --config=configs/cheetah.py:td3 --seed=1    # TD3 (any algorithm)
+  ./run python -m ira.main --config=configs/walker.py --config.ira.k=5 --config.num_steps=100000
+  ./run python -m ira.main --config=configs/gym/halfcheetah.py         # Gymnasium's HalfCheetah
+
+From the repository root; `./run` runs the command in the project's .venv (made on first use).
 
 Run-level settings are flags; everything about the algorithm and the task is in the
 config, overridable as --config.a.b=value. Starting on a workdir that holds a checkpoint
@@ -299,10 +302,17 @@ def _main(trainer_box: list) -> None:
         trainer_box.append(trainer)
         clock = trainer.clock()
         if resume_state is not None:
-            trainer.load_checkpoint(resume_state)
+            try:
+                trainer.load_checkpoint(resume_state)
+            except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+                detail = (str(e).splitlines() or [""])[0]
+                raise ckpt.CheckpointError(
+                    f"checkpoint {ckpt.path_in(workdir)} does not match this run's learner "
+                    f"({type(e).__name__}: {detail}): pass --fresh to start over (the old "
+                    "files are moved aside)") from None
             clock = trainer.clock()
             logger.text(clock, f"resuming {workdir} from step {clock.step} "
-                        f"(frame {clock.frame}, {len(trainer.state.evals)} evaluations; "
+                        f"(frame {clock.frame}, {_count(len(trainer.state.evals), 'evaluation')}; "
                         f"{_update_name(config)})")
         else:
             logger.text(clock, f"training {config.algorithm} on {config.env.domain}-"
@@ -311,8 +321,8 @@ def _main(trainer_box: list) -> None:
         summary = trainer.run()
         write_json(os.path.join(workdir, "summary.json"), summary)
         score = summary["score"]
-        logger.text(trainer.clock(), f"done: score (mean of the last "
-                    f"{config.score_last_evals} evaluations) "
+        scored = _count(min(config.score_last_evals, len(trainer.state.evals)), "evaluation")
+        logger.text(trainer.clock(), f"done: score (mean of the last {scored}) "
                     f"{'none' if score is None else f'{score:.1f}'}; the run is in {workdir}")
         logger.close()
     except (UsageError, configlib.ConfigError, ckpt.CheckpointError,
@@ -338,6 +348,11 @@ def _main(trainer_box: list) -> None:
     finally:
         if trainer is not None:
             trainer.close()
+
+
+def _count(n: int, noun: str) -> str:
+    """1 evaluation, 2 evaluations."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _update_name(config) -> str:

@@ -114,9 +114,11 @@ shrunk by the rounding of both definitions (float32: (2d + 8) u32 relative, whic
 the sequential sums; float64: negligible but counted), must exceed the k-th float32
 distance (for L2 the squares are compared). Rows that fail ask the tree for four times as
 many candidates, up to all of them. So it returns exactly what brute force returns, bit
-for bit, ties included. It is 10-30x slower than the native engines at d = 6 and far slower
-at d >= 12, where trees barely prune: it is the fallback "auto" takes, with a one-line
-notice, when no C compiler is found and no cached build exists.
+for bit, ties included. As training uses it (one insert and one search of 256 queries per
+update, n = 2e5, d = 6) it is 16-19x slower than the native engine
+(bench/scipy_fallback.log) and far slower at d >= 12, where trees barely prune: it is the
+fallback "auto" takes, with a one-line notice, when no C compiler is found and no cached
+build exists.
 
 CUDA and backend="torch"
 ------------------------
@@ -452,7 +454,7 @@ class _TreeSearch:
 
 def _notice_no_compiler(error: Exception) -> None:
     print(f"notice: {str(error).split(':')[0]}, so the k-NN search runs on scipy's cKDTree "
-          "(exact, ~10-30x slower than the native engine): install gcc for the native one, "
+          "(exact, ~15-20x slower than the native engine): install gcc for the native one, "
           "or set --config.ira.retrieval_backend=scipy to choose this without the notice",
           file=sys.stderr, flush=True)
 

@@ -75,15 +75,32 @@ def test_nan_before_the_first_checkpoint_says_there_is_none(tmp_path):
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
-@pytest.mark.parametrize("content", ["empty dict", "tensor", "state dict"])
+@pytest.mark.parametrize("content", ["empty dict", "tensor", "state dict", "zero values"])
 def test_a_torch_file_that_is_not_a_checkpoint(finished_run, content):
+    from ira.checkpoint import REQUIRED_KEYS
+
     obj = {"empty dict": {}, "tensor": torch.zeros(3),
-           "state dict": torch.nn.Linear(2, 2).state_dict()}[content]
+           "state dict": torch.nn.Linear(2, 2).state_dict(),
+           "zero values": dict.fromkeys(REQUIRED_KEYS, 0)}[content]
     torch.save(obj, finished_run / "checkpoint.pt")
     p = run_binary([*TD3, f"--workdir={finished_run}", *flag_overrides(num_steps=300)])
     assert p.returncode == 2
     line = one_error_line(p)
     assert "not an ira checkpoint" in line and "mv " in line and "checkpoint.prev.pt" in line
+
+
+def test_a_checkpoint_whose_learner_does_not_fit_is_one_line(finished_run):
+    """The fields' types are right, but the agent's state is not this learner's."""
+    path = finished_run / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    state["agent"] = {"actor": torch.zeros(3)}
+    torch.save(state, path)
+    evals_before = (finished_run / "evals.jsonl").read_bytes()
+    p = run_binary([*TD3, f"--workdir={finished_run}", *flag_overrides(num_steps=300)])
+    assert p.returncode == 2
+    line = one_error_line(p)
+    assert "does not match this run's learner" in line and "--fresh" in line
+    assert (finished_run / "evals.jsonl").read_bytes() == evals_before
 
 
 def test_both_checkpoints_corrupt_advises_fresh(finished_run):

@@ -2,6 +2,7 @@
 the same keys and steps as metrics.jsonl / evals.jsonl, across a SIGKILL and a resume."""
 
 import glob
+import importlib.util
 import json
 import os
 import random
@@ -20,9 +21,12 @@ from ira.sinks import settings
 
 from .helpers import ROOT, flag_overrides, run_binary, tiny_config
 
-tensorboard = pytest.importorskip(
-    "tensorboard", reason="tensorboard not installed (requirements-extras.txt)")
-wandb = pytest.importorskip("wandb", reason="wandb not installed (requirements-extras.txt)")
+EXTRAS = [m for m in ("tensorboard", "wandb") if importlib.util.find_spec(m) is None]
+if EXTRAS and os.environ.get("CI"):  # CI installs them (.ci/run): a skip there would hide it
+    raise ImportError(f"{', '.join(EXTRAS)} missing: pip install -r requirements-extras.txt")
+if EXTRAS:
+    pytest.skip(f"{', '.join(EXTRAS)} not installed: pip install -r requirements-extras.txt "
+                "-c requirements.lock", allow_module_level=True)
 
 SINKS_ON = ["--config.logging.tensorboard.enabled=True", "--config.logging.wandb.enabled=True",
             "--config.logging.wandb.mode=offline", "--config.logging.rerun.enabled=False"]

@@ -87,6 +87,10 @@ def test_help_exits_zero():
     assert proc.returncode == 0, proc.stderr
     assert "--config" in proc.stdout and "--threads" in proc.stdout and "(default: '1')" in \
         proc.stdout
+    # The examples run as the README's do (a bare `python -m ira.main` outside .venv fails
+    # with "No module named 'absl'").
+    examples = [ln.strip() for ln in proc.stdout.splitlines() if "-m ira.main" in ln]
+    assert examples and all(ln.startswith("./run python -m ira.main") for ln in examples)
 
 
 def test_evaluations_log_the_value_gap_over_complete_returns(tmp_path):
@@ -183,3 +187,10 @@ def test_ira_trains_on_cuda(tmp_path):
     assert [e["step"] for e in evals] == [100, 200, 300]
     assert all(abs(e["eval/return"]) < 1e6 for e in evals)
     assert json.loads((tmp_path / "meta.json").read_text())["device"].startswith("cuda")
+
+
+def test_counts_are_singular_for_one():
+    from ira import main
+
+    assert (main._count(1, "evaluation"), main._count(3, "evaluation")) == (
+        "1 evaluation", "3 evaluations")

@@ -133,3 +133,17 @@ def test_the_scipy_engine_is_exact_through_inserts_and_snapshots(metric):
         q = torch.rand(5, d, generator=g)
         assert torch.equal(index.search(q, 3).slots, brute_force_knn(buf.actions, q, 3,
                                                                      metric).slots)
+
+
+def test_the_notice_and_the_readme_state_the_same_slowdown(capsys):
+    """The no-compiler notice and README's "A C compiler" paragraph quote one measurement
+    (bench/scipy_fallback.log)."""
+    import re
+
+    retrieval._notice_no_compiler(native.CompilerNotFound("no C compiler found: x"))
+    notice = capsys.readouterr().err
+    (claim,) = re.findall(r"~\d+-\d+x", notice)
+    with open(os.path.join(ROOT, "README.md"), encoding="utf-8") as f:
+        readme = f.read()
+    paragraph = readme[readme.index("**A C compiler**"):][:600]
+    assert f"{claim} slower per search" in paragraph.replace("\n", " ")

@@ -77,7 +77,8 @@ def test_values_average_the_steps_with_a_complete_return(run, capsys, tmp_path):
         assert row["head_mc_return"] == pytest.approx(mc[:n].mean(), rel=1e-5)
     # At the run's own gamma (0.99) no step of a 25-step episode has a complete return.
     status, out, _ = tool(capsys, "values", workdir)
-    assert status == 0 and out.strip().splitlines()[1].split()[4:] == ["0", "-", "-", "-"]
+    assert status == 0 and out.strip().splitlines()[1].split()[4:8] == ["0", "-", "-", "-"]
+    assert "(25 steps readable; at gamma 0.99" in out.strip().splitlines()[1]  # and why
 
 
 def test_export_gif_and_mp4(run, capsys, tmp_path):
@@ -141,6 +142,8 @@ def test_cut_before_the_channels_is_one_line_naming_them(run, capsys, tmp_path):
         assert status == 2 and len(errors) == 1, (argv, err)
         assert "has no /" in errors[0] and "/reward" in errors[0] and "/q" in errors[0]
         assert "cut short after 489 bytes" in errors[0]
+        if argv[0] == "values":
+            assert out == ""  # no table header before the error
     status, out, err = tool(capsys, "list", str(cut))
     assert status == 0 and "[TRUNCATED]" in out
 
@@ -224,6 +227,26 @@ def test_truncated_file_recovers_complete_chunks(run, capsys, tmp_path):
     status, out, _ = tool(capsys, "show", cut)
     rows = out.strip().splitlines()[2:]  # the steps complete on every topic
     assert status == 0 and len(rows) in (recovered, recovered - 1)
+
+
+def test_an_overwritten_file_is_damaged_not_cut_and_values_says_why_no_step_counts(
+        run, capsys, tmp_path):
+    workdir, _, _ = run
+    src = os.path.join(workdir, "mcap", "eval-000000100-00.mcap")
+    bad = str(tmp_path / "eval-000000100-00.mcap")
+    shutil.copy(src, bad)
+    size = os.path.getsize(src)
+    with open(bad, "r+b") as f:  # bytes overwritten in the middle, the size unchanged
+        f.seek(size // 2)
+        f.write(b"\0" * 300)
+    status, out, err = tool(capsys, "values", bad)
+    assert status == 0
+    assert "was damaged at about byte" in err and f"of {size}" in err
+    assert "cut short" not in err
+    (row,) = out.strip().splitlines()[1:]
+    # 25-step episodes: no step is 299 steps (gamma 0.99) before the end
+    assert f"of {EPISODE} steps readable; at gamma 0.99 a step's MC return is nearly " \
+        "complete only 299 steps before the end" in row
 
 
 def test_bad_files_are_one_line_errors(tmp_path, capsys):

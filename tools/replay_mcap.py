@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -192,9 +193,7 @@ def cmd_values(args) -> None:
     """Predicted Q (min over critics) vs the discounted MC return (recomputed from the
     rewards at the run's discount, or --gamma), averaged over the steps whose MC return is
     nearly complete (ira.evaluation.complete_steps), per episode."""
-    rows = []
-    print(f"{'file':<26} {'step':>9} {'i':>2} {'return':>9} {'steps':>5} {'Q':>9} {'MC':>9} "
-          f"{'Q - MC':>9}")
+    rows, lines = [], []  # printed after every file was read: an error prints no table
     for path in files_of(args.path):
         ep = read(path)
         ep.require(("/reward", "/q"))
@@ -209,10 +208,23 @@ def cmd_values(args) -> None:
         row = {**meta, "return": ep.total_return,
                **({f"head_{k}": v for k, v in gap.items()} if gap else {})}
         rows.append(row)
-        cells = (f"{gap['steps']:5.0f} {gap['q']:9.2f} {gap['mc_return']:9.2f} "
-                 f"{gap['gap']:+9.2f}" if gap else f"{0:5d} {'-':>9} {'-':>9} {'-':>9}")
-        print(f"{os.path.basename(path):<26} {row.get('step', '?'):>9} {row.get('index', '?'):>2} "
-              f"{ep.total_return:9.2f} {cells}")
+        if gap:
+            cells = (f"{gap['steps']:5.0f} {gap['q']:9.2f} {gap['mc_return']:9.2f} "
+                     f"{gap['gap']:+9.2f}")
+        else:  # say why no step counts
+            of = f" of {ep.expected_length}" if ep.truncated and ep.expected_length else ""
+            why = f"{n}{of} steps readable"
+            if n and 0 < gamma < 1:
+                tail = math.ceil(math.log(0.05) / math.log(gamma))
+                why += (f"; at gamma {gamma:g} a step's MC return is nearly complete only "
+                        f"{tail} steps before the end")
+            cells = f"{0:5d} {'-':>9} {'-':>9} {'-':>9}  ({why})"
+        lines.append(f"{os.path.basename(path):<26} {row.get('step', '?'):>9} "
+                     f"{row.get('index', '?'):>2} {ep.total_return:9.2f} {cells}")
+    print(f"{'file':<26} {'step':>9} {'i':>2} {'return':>9} {'steps':>5} {'Q':>9} {'MC':>9} "
+          f"{'Q - MC':>9}")
+    for line in lines:
+        print(line)
     if args.jsonl:
         tmp = args.jsonl + ".tmp"
         with open(tmp, "w") as f:

@@ -288,7 +288,9 @@ class EpisodeFile:
     files), `{"data": bytes, "format": str}` on /camera, and the decoded protobuf message
     itself on /scene and /tf. schemas: topic -> schema name; encodings: topic -> message
     encoding ("json" in files written before protobuf); truncated: None for a complete
-    file, else why reading stopped; chunks: complete chunks read.
+    file, else why reading stopped ("cut short after N bytes" where the file ends early,
+    "damaged at about byte N of M" where unreadable bytes follow); chunks: complete chunks
+    read.
     """
 
     path: str
@@ -445,8 +447,12 @@ def read_file(path: str) -> EpisodeFile:
                 elif isinstance(rec, records.DataEnd):
                     break  # the summary section only repeats what was read
         except (exceptions.McapError, EOFError, ValueError, struct.error) as e:
-            out.truncated = (f"cut short after {size} bytes "
-                             f"({type(e).__name__}{': ' + str(e) if str(e) else ''})")
+            detail = f"{type(e).__name__}{': ' + str(e) if str(e) else ''}"
+            at = f.tell()  # where the reader stopped: the end of a cut file, or before it
+            if at < size:  # bytes follow that could not be read: overwritten, not cut
+                out.truncated = f"damaged at about byte {at} of {size} ({detail})"
+            else:
+                out.truncated = f"cut short after {size} bytes ({detail})"
     return out
 
 
