@@ -230,7 +230,7 @@ def test_sweep_status_shows_each_runs_progress(tmp_path):
     lines = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines()[1:]}
     assert lines["cheetah-run/td3/seed0"] == ["finished", "20,000", "40,000", "40.0"]
     assert lines["cheetah-run/td3/seed1"] == ["stopped", "10,000", "20,000", "20.0", "50.0",
-                                              "0.1", "h"]
+                                              "3", "min"]  # 200 s (not "0.1 h")
     assert lines["cheetah-run/td3/seed2"] == ["not", "started"]
     assert not (root / "cheetah-run" / "td3" / "seed2").exists()  # nothing was started
 
@@ -250,6 +250,24 @@ def test_sweep_skips_finished_runs(tmp_path):
     p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.stdout.splitlines()[0] == "16 runs, 1 finished, 0 running elsewhere, 15 to run"
     assert f"--workdir={done} " not in p.stdout
+
+
+@pytest.mark.parametrize("flag", ["--status", "--dry_run", "--backend=ray", "--threads=2"])
+def test_sweep_flags_after_the_double_dash_are_refused(tmp_path, flag):
+    p = subprocess.run([sys.executable, "tools/sweep.py", f"--root={tmp_path}", "--dry_run",
+                        "--", "--device=cpu", flag], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0, p.stderr
+    assert f"{flag} is a flag of tools/sweep.py" in p.stderr and "before the --" in p.stderr
+    assert not os.listdir(tmp_path)
+
+
+def test_time_left_has_minutes_below_an_hour():
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    import sweep
+
+    assert [sweep.time_left(s) for s in (0, 20, 200, 3599, 3600, 12_600, float("inf"))] == [
+        "0 min", "1 min", "3 min", "60 min", "1.0 h", "3.5 h", "?"]
 
 
 @pytest.mark.parametrize("bad", ["--tasks=cheeta"])

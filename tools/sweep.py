@@ -32,6 +32,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import math
 import os
 import shutil
 import signal
@@ -95,7 +96,7 @@ class Job:
         if len(rows) == 2 and last["wall"] > rows[0]["wall"] and state != "finished":
             speed = (last["step"] - rows[0]["step"]) / (last["wall"] - rows[0]["wall"])
             left = max(self.num_steps - last["step"], 0) / speed if speed > 0 else float("inf")
-            line += f" {speed:8.1f} {left / 3600:7.1f} h"
+            line += f" {speed:8.1f} {time_left(left):>9}"
         return line
 
 
@@ -210,6 +211,15 @@ BACKEND_FLAGS = {  # flags that only one backend reads
 INSTALL = "pip install -r requirements-cluster.txt"
 
 
+def time_left(seconds: float) -> str:
+    """200 -> '3 min', 12600 -> '3.5 h' (minutes below an hour, where 0.1 h steps hide it)."""
+    if not math.isfinite(seconds):
+        return "?"
+    if seconds < 3600:
+        return f"{max(round(seconds / 60), 1)} min" if seconds > 0 else "0 min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=_Formatter)
     p.add_argument("--root", default="runs/sweep", help="parent of the run directories")
@@ -266,6 +276,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "submitting)")
     p.add_argument("extra", nargs="*", help="further flags for ira.main, after --")
     a = p.parse_args(argv)
+    ours = {s.split("=")[0] for action in p._actions for s in action.option_strings}
+    misplaced = [x for x in a.extra if x.split("=")[0] in ours]
+    if misplaced:
+        fail(f"{misplaced[0]} is a flag of tools/sweep.py, but it comes after --, where every "
+             "flag goes to ira.main: put it before the --")
     for backend, flags in BACKEND_FLAGS.items():
         for f in flags:
             if a.backend != backend and getattr(a, f) != p.get_default(f):
