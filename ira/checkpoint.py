@@ -99,7 +99,8 @@ def _wrong_types(state: dict[str, Any]) -> list[str]:
         for key, want in types.items():
             value = d.get(key)
             if isinstance(value, bool) or not isinstance(value, want):
-                out.append(f"{prefix}{key} is a {type(value).__name__}")
+                name = type(value).__name__
+                out.append(f"{prefix}{key} is {'an' if name[0] in 'aeiou' else 'a'} {name}")
         return out
 
     wrong = check(state, _TYPES)
