@@ -312,3 +312,20 @@ def test_sweep_budgets_per_algorithm(tmp_path):
     p = subprocess.run([*base_args, "--num_steps=sac:125000"], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)
     assert p.returncode != 0 and "no budget for ppo, td3" in p.stderr
+
+
+def test_sacct_errors_without_accounting_are_one_note(capsys):
+    import logging
+
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    import sweep_backends
+
+    f = sweep_backends.quiet_sacct()
+    assert sweep_backends.quiet_sacct() is f  # installed once
+    log = logging.getLogger("submitit")
+    for call in (1, 2, 3):
+        log.warning(f"Call #{call} - Bypassing sacct error Command 'sacct' returned non-zero "
+                    "exit status 1., status may be inaccurate.")
+    out, err = capsys.readouterr()
+    assert out.count("note: sacct fails here") == 1 and "Bypassing" not in out + err
+    log.removeFilter(f)

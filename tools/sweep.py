@@ -404,7 +404,9 @@ def main(argv=None) -> None:
         return
     failed = [c.name for c, code in zip(cmds, codes) if code != 0]
     if failed:
-        fail(f"{len(failed)} runs failed: {', '.join(failed)} (see their stdout.log)")
+        runs = f"{len(failed)} run{'' if len(failed) == 1 else 's'}"
+        fail(f"{runs} failed: {', '.join(failed)} (see their stdout.log; the same command "
+             "resumes them)")
 
 
 if __name__ == "__main__":

@@ -317,6 +317,24 @@ def reachable(address: str) -> None:
                          "its nodes, or leave --ray_address out for a local Ray") from None
 
 
+def failure(job, error: Exception, cmd: Command) -> str:
+    """Why an array task ended without finishing its run, in one line: Slurm's state (when
+    sacct knows it), the run's last line (its stdout.log), and what to do."""
+    try:
+        state = job.state  # CANCELLED, FAILED, TIMEOUT, ... (UNKNOWN without accounting)
+    except Exception:  # noqa: BLE001 - status lookups may fail in many ways
+        state = "UNKNOWN"
+    last = ""
+    log = os.path.join(cmd.workdir, "stdout.log")
+    if os.path.exists(log):
+        with open(log, errors="replace") as f:
+            lines = [ln.strip() for ln in f if ln.strip()]
+        last = lines[-1] if lines else ""
+    detail = last.split(": resume with")[0] or (str(error).strip().splitlines() or ["?"])[-1]
+    return (f"Slurm state {state}; the run's last line: {detail[:200]}; rerun the same command "
+            "to resume it from its checkpoint")
+
+
 def wait_released(cmds: list[Command], timeout: float = STOP_GRACE_S + 15) -> None:
     """Waits until no run of `cmds` holds its workdir (a second Ctrl-C stops waiting)."""
     deadline = time.time() + timeout
@@ -325,6 +343,59 @@ def wait_released(cmds: list[Command], timeout: float = STOP_GRACE_S + 15) -> No
             time.sleep(POLL_S)
     except KeyboardInterrupt:
         pass
+
+
+class _QuietSacct:
+    """A filter on submitit's logger: without Slurm accounting every poll of `--wait` fails to
+    call sacct and submitit warns twice ("Bypassing sacct error"); the states then come from
+    the task's own files, so one note replaces them all."""
+
+    def __init__(self):
+        self.noted = False
+
+    def filter(self, record) -> bool:
+        if "Bypassing sacct error" not in record.getMessage():
+            return True
+        if not self.noted:
+            self.noted = True
+            print("note: sacct fails here (no Slurm accounting, which the sweep does not need); "
+                  "submitit reads the tasks' states from their files instead", flush=True)
+        return False
+
+
+class _QuietCheckOutput:
+    """subprocess, whose check_output sends the child's stderr to /dev/null unless told: for
+    submitit's sacct calls, whose "Slurm accounting storage is disabled" on every poll would
+    reach the terminal (the failure itself still arrives, as the warning _QuietSacct notes)."""
+
+    def __getattr__(self, name):
+        return getattr(subprocess, name)
+
+    @staticmethod
+    def check_output(*args, **kwargs):
+        kwargs.setdefault("stderr", subprocess.DEVNULL)
+        return subprocess.check_output(*args, **kwargs)
+
+
+def quiet_sacct() -> _QuietSacct:
+    """Installs `_QuietSacct` on submitit's logger and `_QuietCheckOutput` in its status
+    poller (once); returns the filter."""
+    import logging
+
+    try:
+        from submitit.core import core
+
+        if not isinstance(core.subprocess, _QuietCheckOutput):
+            core.subprocess = _QuietCheckOutput()
+    except ImportError:  # (the filter alone is harmless)
+        pass
+    log = logging.getLogger("submitit")
+    for f in log.filters:
+        if isinstance(f, _QuietSacct):
+            return f
+    f = _QuietSacct()
+    log.addFilter(f)
+    return f
 
 
 class SlurmBackend:
@@ -374,6 +445,7 @@ class SlurmBackend:
                   "--status", flush=True)
             return None
         codes = []
+        quiet_sacct()
         try:
             for cmd, job in zip(cmds, jobs):
                 try:
@@ -382,7 +454,7 @@ class SlurmBackend:
                     print(f"finished {cmd.name}", flush=True)
                 except Exception as e:  # submitit re-raises the task's error as text
                     codes.append(1)
-                    print(f"FAILED {cmd.name}: {str(e).strip().splitlines()[-1]}", flush=True)
+                    print(f"FAILED {cmd.name}: {failure(job, e, cmd)}", flush=True)
         except KeyboardInterrupt:
             print("stopped waiting: the array goes on (scancel it to stop the runs; each "
                   "stays resumable)", flush=True)
