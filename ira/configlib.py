@@ -69,6 +69,10 @@ ADDED_KEYS: dict[str, Any] = {
     "mbpo.log_var_bound_coef": 0.01, "mbpo.model_train_freq": 250,
     "mbpo.rollout_batch_size": 100_000, "mbpo.rollout_schedule": [20, 150, 1, 1],
     "mbpo.epoch_length": 1000, "mbpo.model_retain_epochs": 1, "mbpo.real_ratio": 0.05,
+    # The TensorBoard and W&B sinks (off before them).
+    "logging.tensorboard.enabled": False, "logging.tensorboard.video": True,
+    "logging.wandb.enabled": False, "logging.wandb.project": "ira",
+    "logging.wandb.entity": None, "logging.wandb.mode": "online", "logging.wandb.video": True,
 }
 
 _CHOICES = {
@@ -224,6 +228,29 @@ def _check_finite(config: config_dict.ConfigDict) -> None:
                               f"--config.{path}")
 
 
+def ranking_bytes(config: config_dict.ConfigDict) -> int:
+    """About the memory one update's ranking needs: the target critics' pass over the B x k
+    (state, neighbour) rows holds, per row, a layer's input and output for each of the E
+    critics: B x k x E x 2 x max(hidden) float32s (obs and actions of the rows aside)."""
+    a = config.agent
+    critics = a.num_critics or 2
+    return a.batch_size * config.ira.k * critics * 2 * max(a.hidden) * 4
+
+
+def _check_ranking_memory(config: config_dict.ConfigDict) -> None:
+    """Refuses a k whose ranking cannot fit in half of this machine's memory."""
+    import psutil
+
+    need, total = ranking_bytes(config), psutil.virtual_memory().total
+    if need > total / 2:
+        raise ConfigError(
+            f"ira.k={config.ira.k} cannot run here: each update ranks agent.batch_size x k = "
+            f"{config.agent.batch_size * config.ira.k} (state, neighbour) pairs through the "
+            f"target critics, ~{need / 2**30:.0f} GiB (B x k x critics x 2 x max(hidden) x 4 "
+            f"bytes), more than half of this machine's {total / 2**30:.0f} GiB: lower "
+            "--config.ira.k (the paper's is 10; the time per update grows with k too)")
+
+
 def validate(config: config_dict.ConfigDict) -> None:
     spec = spec_of(config)
     from ira import envs
@@ -273,6 +300,7 @@ def validate(config: config_dict.ConfigDict) -> None:
         if k + 1 > n:
             raise ConfigError(f"ira.k={k} needs an action buffer of at least k+1 actions, but "
                               f"ira.buffer_size={n}: raise --config.ira.buffer_size")
+        _check_ranking_memory(config)
     for check in entry.validators:  # the learner's own fields (LearnerSpec.validators)
         globals()[check](config)
     if config.agent.backend == "native" and spec.learner not in NATIVE_LEARNERS:

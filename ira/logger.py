@@ -10,13 +10,17 @@ makes each one a no-op), so the loop never knows which sinks exist:
 - `text(clock, message)`: a line for humans;
 - `progress(clock, status)`: where the run is, about twice a second (the console's bar);
   `status` has the last evaluation return and the score so far (None before any);
-- `flush()` / `close()`; `position()` / `truncate(position)` for exact resume.
+- `flush()` / `close()`; `position()` / `truncate(position)` for exact resume;
+  `resumed(position)` after every sink was truncated on resume (the checkpoint's position of
+  this sink, None when it was not on then): `metrics.jsonl` / `evals.jsonl` then hold exactly
+  the rows up to the checkpoint (`jsonl_history`), which a sink that lost them may log again.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import heapq
 import json
 import os
 import sys
@@ -97,6 +101,8 @@ class Sink:
 
     def truncate(self, position: Any) -> None: ...
 
+    def resumed(self, position: Any) -> None: ...
+
 
 def to_float(value: Any) -> float:
     if isinstance(value, torch.Tensor):
@@ -144,6 +150,28 @@ class Logger:
         for s in self.sinks:
             if type(s).__name__ in positions:
                 s.truncate(positions[type(s).__name__])
+        for s in self.sinks:
+            s.resumed(positions.get(type(s).__name__))
+
+
+def jsonl_history(workdir: str) -> list[tuple[Clock, dict[str, float]]]:
+    """The rows of `metrics.jsonl` and `evals.jsonl` as (clock, values), merged in step order
+    (rows of one step in file order, the metrics first); non-finite values back as floats."""
+
+    def rows(name: str):
+        path = os.path.join(workdir, name)
+        if not os.path.exists(path):
+            return []
+        out = []
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                r = json.loads(line)
+                clock = Clock(r.pop("step"), r.pop("frame"), r.pop("update"), r.pop("wall"))
+                out.append((clock, {k: float(v) for k, v in r.items()}))
+        return out
+
+    return list(heapq.merge(rows("metrics.jsonl"), rows("evals.jsonl"),
+                            key=lambda row: row[0].step))
 
 
 class JsonlSink(Sink):
@@ -216,8 +244,11 @@ class ConsoleSink(Sink):
             from tqdm import tqdm
 
             tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+            # miniters=1: tqdm would otherwise tune how many steps pass between redraws in
+            # the fast random phase (hundreds) and then freeze for seconds once learning
+            # slows the steps down; mininterval alone keeps the redraws to ~2 a second.
             self.bar = tqdm(total=total_steps, initial=initial_step, unit="step",
-                            dynamic_ncols=True, file=self.stream,
+                            dynamic_ncols=True, file=self.stream, miniters=1,
                             mininterval=0.5 if tty else 60.0,
                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}] "
                                        "{postfix}")
@@ -304,6 +335,23 @@ def summary_due(every: int, step: int, last: int, values: dict[str, float]) -> b
 def summary_line(clock: Clock, values: dict[str, float]) -> str:
     shown = {k.split("/", 1)[1]: v for k, v in values.items() if k in SUMMARY_KEYS}
     return f"step {clock.step}: " + ", ".join(f"{k} {v:.3g}" for k, v in shown.items())
+
+
+def print_line(message: str, stream=None, final: bool = False) -> None:
+    """Prints one line on stderr (or `stream`) without gluing it to a progress bar that is
+    up: through tqdm.write (the bar is cleared and redrawn below the line), or, with
+    `final` (the process is about to exit), after closing the bars, so the line comes last."""
+    stream = stream or sys.stderr
+    tqdm_module = sys.modules.get("tqdm")
+    bars = list(getattr(getattr(tqdm_module, "tqdm", None), "_instances", ()) or ())
+    if not bars:
+        print(message, file=stream, flush=True)
+    elif final:
+        for bar in bars:
+            bar.close()
+        print(message, file=stream, flush=True)
+    else:
+        tqdm_module.tqdm.write(message, file=stream)
 
 
 def _duration(seconds: float) -> str:

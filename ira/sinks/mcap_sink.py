@@ -127,14 +127,15 @@ def foxglove_schema(message_class) -> bytes:
 
 class McapSink(Sink):
     def __init__(self, workdir: str, chunk_size: int, compression: str, jpeg_quality: int,
-                 context, run_metadata: dict[str, str]):
+                 context, run_metadata: dict[str, str], directory: str | None = None):
         """context: an object whose `.control_timestep` (seconds per frame) is known by the
         time an episode arrives, and whose `.scene` (a `scene.Scene` or None) describes the
-        model (the evaluation hooks); run_metadata: str -> str.
+        model (the evaluation hooks); run_metadata: str -> str; directory: write the files
+        there instead of <workdir>/mcap (tools/evaluate.py).
 
         Raises UnwritableDirError when mcap/ cannot be created or written (checked here, at
         start-up, not at the first evaluation), OSError(ENOSPC) on a full disk."""
-        self.dir = os.path.join(workdir, "mcap")
+        self.dir = directory or os.path.join(workdir, "mcap")
         check_writable(self.dir)
         self.chunk_size, self.compression = chunk_size, compression
         self.jpeg_quality = jpeg_quality
@@ -273,7 +274,9 @@ class EpisodeFile:
     files), `{"data": bytes, "format": str}` on /camera, and the decoded protobuf message
     itself on /scene and /tf. schemas: topic -> schema name; encodings: topic -> message
     encoding ("json" in files written before protobuf); truncated: None for a complete
-    file, else why reading stopped; chunks: complete chunks read.
+    file, else why reading stopped ("cut short after N bytes" where the file ends early,
+    "damaged at about byte N of M" where unreadable bytes follow); chunks: complete chunks
+    read.
     """
 
     path: str
@@ -430,8 +433,12 @@ def read_file(path: str) -> EpisodeFile:
                 elif isinstance(rec, records.DataEnd):
                     break  # the summary section only repeats what was read
         except (exceptions.McapError, EOFError, ValueError, struct.error) as e:
-            out.truncated = (f"cut short after {size} bytes "
-                             f"({type(e).__name__}{': ' + str(e) if str(e) else ''})")
+            detail = f"{type(e).__name__}{': ' + str(e) if str(e) else ''}"
+            at = f.tell()  # where the reader stopped: the end of a cut file, or before it
+            if at < size:  # bytes follow that could not be read: overwritten, not cut
+                out.truncated = f"damaged at about byte {at} of {size} ({detail})"
+            else:
+                out.truncated = f"cut short after {size} bytes ({detail})"
     return out
 
 
