@@ -350,3 +350,120 @@ def test_a_run_another_sweep_took_after_the_plan_is_skipped(tmp_path, capsys):
     assert not (taken / "ran").exists()
     assert (tmp_path / NAMES[1] / "ran").exists()
     assert f"skipped {NAMES[0]} (running elsewhere)" in capsys.readouterr().out
+
+
+def fake_slurm(bin_dir, squeue=None, sacct=None):
+    """Writes squeue/sacct stand-ins into `bin_dir`: each appends its arguments to
+    <bin_dir>/calls and prints `squeue`/`sacct` (text, or (text, exit status)); shell
+    builtins only, as PATH then holds nothing else."""
+    bin_dir.mkdir(exist_ok=True)
+    for name, spec in (("squeue", squeue), ("sacct", sacct)):
+        if spec is None:
+            continue
+        text, code = spec if isinstance(spec, tuple) else (spec, 0)
+        (bin_dir / f"{name}.out").write_text(text)
+        script = bin_dir / name
+        script.write_text(f'#!/bin/sh\necho "{name} $*" >> {bin_dir / "calls"}\n'
+                          f'while IFS= read -r line; do echo "$line"; done < {script}.out\n'
+                          + ("echo 'slurm_load_jobs error: Unable to contact slurm controller' "
+                             f">&2\nexit {code}\n" if code else ""))
+        script.chmod(0o755)
+    return bin_dir
+
+
+def submitted(root, name, job_id, cluster="slurm"):
+    """A run's workdir as SlurmBackend leaves it after submitting (its slurm.json)."""
+    sys.path.insert(0, ROOT)
+    from tools import sweep_backends
+
+    sweep_backends.record_submission(str(root / name), job_id, cluster, str(root / ".submitit"))
+
+
+def status(root, path, *args):
+    """`--status` of the 3-seed tiny grid with PATH=`path` (only the fakes, or nothing)."""
+    p = subprocess.run([sys.executable, "tools/sweep.py", f"--root={root}", *GRID,
+                        "--seeds=0,1,2", "--status", *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "PATH": str(path)})
+    assert p.returncode == 0, p.stderr
+    return p
+
+
+def write_evals(workdir, rows):
+    workdir.mkdir(parents=True, exist_ok=True)
+    with open(workdir / "evals.jsonl", "w") as f:
+        for step, wall in rows:
+            f.write(json.dumps({"step": step, "frame": 2 * step, "eval/return": 10.0,
+                                "wall": wall}) + "\n")
+
+
+THREE = [*NAMES, "cartpole-balance/td3/seed2"]
+
+
+def test_status_shows_the_slurm_queue(tmp_path):
+    """Runs submitted to Slurm show what squeue says (running on a node, pending, requeued),
+    and those squeue no longer lists what sacct says; one call of each for the grid."""
+    root = tmp_path / "grid"
+    write_evals(root / THREE[0], [(300, 100.0), (600, 130.0)])  # 10 steps/s
+    for name, job_id in zip(THREE, ("41_0", "41_1", "41_2")):
+        submitted(root, name, job_id)
+    fakes = fake_slurm(
+        tmp_path / "bin",
+        squeue="41_0|ira-sweep|RUNNING|node7|None|0\n41_1|ira-sweep|PENDING||BeginTime|1\n"
+               "9_0|other|RUNNING|node1|None|0\n",
+        sacct="41_2|ira-sweep|CANCELLED by 0|node3\n")
+    p = status(root, fakes)
+    lines = p.stdout.splitlines()
+    assert lines[0].endswith("left  slurm")
+    rows = {ln.split()[0]: ln for ln in lines[1:]}
+    assert rows[THREE[0]].split() == [THREE[0], "running", "600", "1,200", "10.0", "10.0",
+                                      "2", "min", "41_0", "on", "node7"]
+    assert rows[THREE[1]].split() == [THREE[1], "requeued", "41_1", "requeued", "1x",
+                                      "(BeginTime)"]
+    assert rows[THREE[2]].split() == [THREE[2], "not", "started", "41_2", "CANCELLED"]
+    assert {ln.index(" 41_") for ln in lines[1:]} == {len(lines[0]) - len(" slurm")}
+    calls = (fakes / "calls").read_text().splitlines()
+    assert [c.split()[0] for c in calls] == ["squeue", "sacct"]
+    assert " -j 41 " in calls[0] and " -j 41 " in calls[1]  # the grid's one array
+    assert p.stderr == ""
+
+
+def test_status_without_a_working_slurm_is_as_before(tmp_path):
+    """No squeue/sacct, or both failing (no controller, no accounting), or runs never
+    submitted to Slurm (or to submitit's local executor): the same rows, nothing on stderr."""
+    root = tmp_path / "grid"
+    write_evals(root / THREE[0], [(300, 100.0), (600, 130.0)])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    before = status(root, empty)  # no records, no squeue: today's output
+    assert before.stdout.splitlines()[1:] == [
+        f"{THREE[0]:40} stopped           600     1,200     10.0     10.0     2 min",
+        f"{THREE[1]:40} not started", f"{THREE[2]:40} not started"]
+    local = fake_slurm(tmp_path / "local", squeue="41_0|ira-sweep|RUNNING|node7|None|0\n",
+                       sacct="")
+    submitted(root, THREE[2], "12345", cluster="local")  # a pid, not a Slurm job
+    assert status(root, local).stdout == before.stdout
+    assert not (local / "calls").exists()  # nothing to ask about: no call at all
+    for name, job_id in zip(THREE, ("41_0", "41_1", "41_2")):
+        submitted(root, name, job_id)
+    assert status(root, empty).stdout == before.stdout  # submitted, but no squeue here
+    stale = "41_0|ira-sweep|RUNNING|node7|None|0\n"  # printed, but the call failed
+    failing = fake_slurm(tmp_path / "failing", squeue=(stale, 1), sacct=("", 1))
+    p = status(root, failing)
+    assert (p.stdout, p.stderr) == (before.stdout, "")
+    assert len((failing / "calls").read_text().splitlines()) == 2
+
+
+def test_a_hanging_squeue_is_given_up(tmp_path, monkeypatch):
+    sys.path.insert(0, ROOT)
+    from tools import sweep_backends
+
+    fakes = tmp_path / "bin"
+    fakes.mkdir()
+    # (a row, then no exit for 30 s: squeue to an unreachable controller)
+    (fakes / "squeue").write_text("#!/bin/sh\necho '41_0|ira-sweep|RUNNING|node7|None|0'\n"
+                                  f"exec {shutil.which('sleep')} 30\n")
+    (fakes / "squeue").chmod(0o755)
+    submitted(tmp_path, "run", "41_0")
+    monkeypatch.setenv("PATH", str(fakes))
+    monkeypatch.setattr(sweep_backends, "QUEUE_TIMEOUT_S", 0.5)
+    assert sweep_backends.slurm_states([str(tmp_path / "run")]) == {}

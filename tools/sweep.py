@@ -79,24 +79,38 @@ class Job:
         path = os.path.join(self.workdir, "evals.jsonl")
         return read_jsonl(path)[-2:] if os.path.exists(path) else []
 
-    def status_row(self) -> str:
-        """One line: state, last evaluation (step, frames, return), speed and time left."""
+    def status_row(self, queue: backends.QueueState | None = None) -> str:
+        """One line: state, last evaluation (step, frames, return), speed and time left;
+        with `queue` (what squeue/sacct say of its Slurm task) the task's state and node."""
         rows = self.progress()
         if self.finished():
             state = "finished"
         elif self.running():
             state = "running"
+        elif queue is not None and queue.live():
+            state = queue.live()  # running, pending, requeued, suspended
         else:
             state = "stopped" if rows else "not started"
-        if not rows:
-            return f"{self.name:40} {state}"
-        last = rows[-1]
-        line = (f"{self.name:40} {state:12} {last['step']:>8,} {last['frame']:>9,} "
-                f"{last.get('eval/return', float('nan')):8.1f}")
-        if len(rows) == 2 and last["wall"] > rows[0]["wall"] and state != "finished":
-            speed = (last["step"] - rows[0]["step"]) / (last["wall"] - rows[0]["wall"])
-            left = max(self.num_steps - last["step"], 0) / speed if speed > 0 else float("inf")
-            line += f" {speed:8.1f} {time_left(left):>9}"
+        line = f"{self.name:40} {state}"
+        if rows or queue is not None:
+            line = f"{self.name:40} {state:12}"
+        if rows:
+            last = rows[-1]
+            line += (f" {last['step']:>8,} {last['frame']:>9,} "
+                     f"{last.get('eval/return', float('nan')):8.1f}")
+        elif queue is not None:
+            line += f" {'':>8} {'':>9} {'':>8}"
+        speed = ""
+        if len(rows) == 2 and rows[1]["wall"] > rows[0]["wall"] and state != "finished":
+            last = rows[1]
+            steps_s = (last["step"] - rows[0]["step"]) / (last["wall"] - rows[0]["wall"])
+            left = (max(self.num_steps - last["step"], 0) / steps_s if steps_s > 0
+                    else float("inf"))
+            speed = f" {steps_s:8.1f} {time_left(left):>9}"
+        if queue is not None:
+            line += (speed or f" {'':>8} {'':>9}") + f"  {queue.detail()}"
+        else:
+            line += speed
         return line
 
 
@@ -373,10 +387,11 @@ def main(argv=None) -> None:
                      [int(s) for s in a.seeds.split(",")],
                      parse_budgets(a.num_steps, a.algorithms.split(",")), variants, a.extra)
     if a.status:
+        queue = backends.slurm_states([j.workdir for j in jobs])  # {} without Slurm
         print(f"{'run':40} {'state':12} {'step':>8} {'frames':>9} {'return':>8} "
-              f"{'steps/s':>8} {'left':>9}")
+              f"{'steps/s':>8} {'left':>9}" + ("  slurm" if queue else ""))
         for j in jobs:
-            print(j.status_row())
+            print(j.status_row(queue.get(j.workdir)))
         return
     finished = [j for j in jobs if j.finished()]
     busy = [j for j in jobs if not j.finished() and j.running()]

@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import json
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -47,6 +49,9 @@ LOCK_WAIT_S = STOP_GRACE_S + 30  # a retry waits this long for the previous try 
 SIGNAL_DELAY_S = STOP_GRACE_S + 60  # Slurm's SIGUSR2 this long before the time limit
 POLL_S = 0.1
 LOCK_NAME = ".lock"  # ira/main.py's workdir lock
+SLURM_JOB_NAME = "ira-sweep"  # every array's job name
+SLURM_RECORD = "slurm.json"  # in a run's workdir: the job id of its last Slurm submission
+QUEUE_TIMEOUT_S = 15  # squeue/sacct: longer, and --status goes on without the queue
 
 
 @dataclasses.dataclass(frozen=True)
@@ -417,7 +422,7 @@ class SlurmBackend:
         ex = submitit.AutoExecutor(folder=self.folder, cluster=self.cluster,
                                    slurm_max_num_timeout=self.timeouts,
                                    local_max_num_timeout=self.timeouts)
-        ex.update_parameters(name="ira-sweep", timeout_min=self.time_min, mem_gb=self.mem_gb,
+        ex.update_parameters(name=SLURM_JOB_NAME, timeout_min=self.time_min, mem_gb=self.mem_gb,
                              cpus_per_task=self.cpus, gpus_per_node=gpus,
                              slurm_partition=self.partition,
                              slurm_array_parallelism=self.array_parallelism,
@@ -437,6 +442,7 @@ class SlurmBackend:
             array = self.executor(gpus).map_array(SlurmTask(), [cmds[i] for i in idx])
             for i, job in zip(idx, array):
                 jobs[i] = job
+                record_submission(cmds[i].workdir, job.job_id, self.cluster, self.folder)
             ids = sorted({j.job_id.split("_")[0] for j in array})  # one id per Slurm array
             print(f"submitted {len(idx)} runs{' with a GPU each' if gpus else ''}: job "
                   f"{', '.join(ids)} (submitit's files in {self.folder})", flush=True)
@@ -460,3 +466,113 @@ class SlurmBackend:
                   "stays resumable)", flush=True)
             raise
         return codes
+
+
+def record_submission(workdir: str, job_id: str, cluster: str, folder: str) -> None:
+    """Writes <workdir>/slurm.json: which array task runs the run (what --status asks squeue
+    and sacct about). A later submission of the same run replaces it."""
+    os.makedirs(workdir, exist_ok=True)
+    tmp = os.path.join(workdir, SLURM_RECORD + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump({"job_id": job_id, "cluster": cluster, "folder": folder,
+                   "submitted": time.time()}, f)
+    os.replace(tmp, os.path.join(workdir, SLURM_RECORD))
+
+
+def submitted_job(workdir: str) -> str | None:
+    """The Slurm job id ("1234_5") of the run's last submission to a real Slurm, or None."""
+    try:
+        with open(os.path.join(workdir, SLURM_RECORD)) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("cluster") != "slurm":
+        return None  # never submitted, or to submitit's local executor (its ids are pids)
+    job_id = record.get("job_id")
+    return job_id if isinstance(job_id, str) and job_id else None
+
+
+@dataclasses.dataclass(frozen=True)
+class QueueState:
+    """What squeue (or, for a job that left the queue, sacct) says of one array task."""
+
+    job_id: str
+    state: str  # Slurm's: PENDING, RUNNING, FAILED, ... ("CANCELLED by 0" -> CANCELLED)
+    node: str = ""
+    reason: str = ""  # why it is pending (Priority, Resources, BeginTime, JobHeldUser, ...)
+    restarts: int = 0  # times Slurm requeued it (squeue's RestartCnt)
+
+    LIVE = {"RUNNING": "running", "COMPLETING": "running", "CONFIGURING": "running",
+            "SIGNALING": "running", "STAGE_OUT": "running", "RESIZING": "running",
+            "PENDING": "pending", "REQUEUED": "requeued", "REQUEUE_HOLD": "requeued",
+            "REQUEUE_FED": "requeued", "SPECIAL_EXIT": "requeued", "SUSPENDED": "suspended",
+            "STOPPED": "suspended", "RESV_DEL_HOLD": "pending"}
+
+    def live(self) -> str | None:
+        """The run's state while Slurm still has its task: running, pending, requeued (a
+        pending task Slurm has requeued before) or suspended; None once the task ended."""
+        word = self.LIVE.get(self.state)
+        return "requeued" if word == "pending" and self.restarts > 0 else word
+
+    def detail(self) -> str:
+        """The slurm column of a --status row: "12_3 on node7", "12_3 (Priority)",
+        "12_3 requeued 1x (BeginTime)", "12_3 FAILED"."""
+        parts = [self.job_id]
+        if self.live() is None:
+            parts.append(self.state)
+        if self.node and self.live() == "running":
+            parts.append(f"on {self.node}")
+        if self.restarts:
+            parts.append(f"requeued {self.restarts}x")
+        if self.reason and self.reason != "None" and self.live() in ("pending", "requeued"):
+            parts.append(f"({self.reason})")
+        return " ".join(parts)
+
+
+def _ask(argv: list[str]) -> list[list[str]]:
+    """One squeue/sacct call: its '|'-separated lines, [] where it is missing, fails or
+    hangs (no controller, accounting disabled): --status then shows what the files say."""
+    if shutil.which(argv[0]) is None:
+        return []
+    try:
+        p = subprocess.run(argv, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                           timeout=QUEUE_TIMEOUT_S)
+    except (OSError, subprocess.SubprocessError):
+        return []
+    if p.returncode != 0:
+        return []
+    return [[x.strip() for x in ln.split("|")] for ln in p.stdout.splitlines() if ln.strip()]
+
+
+def slurm_states(workdirs: list[str]) -> dict[str, QueueState]:
+    """{workdir: QueueState} for the runs whose last submission Slurm still knows: one
+    squeue call for the whole grid (its arrays' tasks, one a line), then one sacct call for
+    the tasks squeue no longer lists (sacct needs Slurm accounting). Nothing is asked when
+    no run was submitted to Slurm."""
+    wanted = {}  # job id -> workdir
+    for wd in workdirs:
+        job_id = submitted_job(wd)
+        if job_id is not None:
+            wanted[job_id] = wd
+    if not wanted:
+        return {}
+
+    def arrays(ids) -> str:  # "12_3" -> "12": one id per array, all its tasks
+        return ",".join(sorted({i.split("_")[0] for i in ids}, key=lambda a: (len(a), a)))
+
+    found: dict[str, QueueState] = {}
+    # (a task of another name is not ours: an id Slurm gave again, e.g. a cluster reinstalled)
+    for row in _ask(["squeue", "-h", "-r", "-j", arrays(wanted), "-O",
+                     "JobArrayID:|,Name:|,State:|,NodeList:|,Reason:|,RestartCnt:"]):
+        if len(row) >= 6 and row[0] in wanted and row[1] == SLURM_JOB_NAME and row[2]:
+            restarts = int(row[5]) if row[5].isdigit() else 0
+            found[row[0]] = QueueState(row[0], row[2], row[3], row[4], restarts)
+    gone = [i for i in wanted if i not in found]
+    if gone:
+        for row in _ask(["sacct", "-n", "-P", "-X", "-j", arrays(gone), "-o",
+                         "JobID,JobName,State,NodeList"]):
+            if (len(row) >= 4 and row[0] in gone and row[0] not in found
+                    and row[1] == SLURM_JOB_NAME and row[2]):
+                node = "" if row[3] in ("", "None assigned") else row[3]
+                found[row[0]] = QueueState(row[0], row[2].split()[0], node)
+    return {wanted[i]: s for i, s in found.items()}
