@@ -9,6 +9,7 @@ requirements-cluster.txt: skipped with that hint where it is missing, an error u
 import importlib.util
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -267,7 +268,10 @@ def test_ray_grid_survives_ctrl_c_a_killed_run_and_a_lost_worker(tmp_path, refer
     os.killpg(driver.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends
     finish(driver, root, code=130)
     print(output(root))
-    assert "interrupted" in output(root)
+    lines = output(root).splitlines()
+    # each run's start (printed by the driver from its ray_attempts.jsonl), then the Ctrl-C
+    assert lines.index("interrupted: stopping 2 runs (each writes its checkpoint)") > max(
+        lines.index(f"starting {n} on {socket.gethostname()}") for n in NAMES)
     for wd, t in zip((a, b), trainers):
         assert not alive(t) and training_process(wd) is None
         assert last_step(wd) < NUM_STEPS
@@ -292,8 +296,29 @@ def test_ray_grid_survives_ctrl_c_a_killed_run_and_a_lost_worker(tmp_path, refer
         # after the Ctrl-C, and again after the kill (once, under heavy load, the second
         # line was missing from run a's log though the evaluations matched: not explained)
         assert log.count(f"resuming {wd} from step") >= 1, name
-    assert "will be retried" in output(root) and "training process was stopped" in \
-        output(root)
+    host = socket.gethostname()
+    lines = output(root).splitlines()
+    for name, wd, end in (
+            (NAMES[0], a, "attempt 1 stopped: the training process exited with status -9; "
+             "Ray retries it"),
+            (NAMES[1], b, "attempt 1 ended without a word (its Ray worker or node died); Ray "
+             "retried it")):
+        # the run's lines in its own order: start, how it ended, the retry, the result
+        mine = [ln for ln in lines if name in ln]
+        assert mine[:3] == [f"resuming {name} on {host}", f"{name}: {end}",
+                            f"resuming {name} on {host} (attempt 2 of 4)"], mine
+        done = re.fullmatch(rf"finished {name} on {host} \(exit 0, (\d+) s, 2 attempts\)",
+                            mine[3])
+        assert done and len(mine) == 4, mine
+        # its seconds: from the first attempt's start to the last one's end, as recorded
+        with open(wd / "ray_attempts.jsonl") as f:
+            records = [json.loads(ln) for ln in f]
+        records = [r for r in records if r["sweep"] == records[-1]["sweep"]]
+        starts = [r["time"] for r in records if r["event"] == "start"]
+        ends = [r["time"] for r in records if r["event"] == "end"]
+        assert len(starts) == 2 and len(ends) == (2 if name == NAMES[0] else 1)
+        assert int(done[1]) == round(max(ends) - min(starts))
+        assert max(ends) - min(starts) > ends[-1] - starts[-1] + 1  # more than the last try
     status = subprocess.run([sys.executable, "tools/sweep.py", f"--root={root}", *GRID,
                              "--status", "--", *TINY], cwd=ROOT, capture_output=True,
                             text=True, timeout=120)
@@ -322,6 +347,10 @@ def test_slurm_array_requeues_a_preempted_run(tmp_path, reference):
     assert "Calling checkpoint method" in logs and "Requeued job" in logs
     # the run was stopped with SIGTERM by the task (not killed by SIGUSR2 or SIGKILL)
     assert stopped(a) == "SIGUSR2 from Slurm (time limit near, or preemption): requeued"
+    for wd in (a, b):  # each run's task, recorded for --status (a local one: not asked)
+        with open(wd / "slurm.json") as f:
+            record = json.load(f)
+        assert record["cluster"] == "local" and record["job_id"], record
 
 
 def test_a_run_another_sweep_took_after_the_plan_is_skipped(tmp_path, capsys):

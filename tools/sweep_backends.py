@@ -16,12 +16,16 @@ limit, which `SlurmTask.checkpoint` handles for it).
 - `RayBackend`: one Ray task per run (1 CPU, a GPU fraction for runs on CUDA). A task whose
   training process is killed (by a signal, or exit 130/143) raises `ChildProcessError`, and
   one whose worker dies is lost: Ray retries both up to `retries` times, and the retry
-  resumes from the checkpoint. Ctrl-C on the driver cancels every task (SIGTERM to each run)
-  and waits for the runs to release their workdirs.
+  resumes from the checkpoint. Each attempt writes its start and end to the run's
+  `ray_attempts.jsonl`; the driver prints them (not Ray's forwarded logs, which come late
+  and out of order), so each run's lines are in order, and a run's seconds are from its
+  first attempt's start to its last one's end. Ctrl-C on the driver cancels every task
+  (SIGTERM to each run) and waits for the runs to release their workdirs.
 - `SlurmBackend`: submitit job arrays, one array task per run. At Slurm's warning signal
   (SIGUSR2, `SIGNAL_DELAY_S` before the time limit, or a preemption by `scancel --signal`)
   `SlurmTask.checkpoint` stops the run (SIGTERM: it writes its checkpoint) and submitit
-  requeues the same command, which resumes.
+  requeues the same command, which resumes. Each run's job id goes to its `slurm.json`,
+  through which `slurm_states` (for `--status`) finds it in squeue's or sacct's answer.
 
 Assumed of a cluster: shared storage, i.e. the repository, its Python environment and the
 sweep root lie at the same paths on every machine that runs a task.
@@ -48,6 +52,7 @@ STOP_GRACE_S = 120  # SIGTERM -> SIGKILL: time for the binary to write its check
 LOCK_WAIT_S = STOP_GRACE_S + 30  # a retry waits this long for the previous try to let go
 SIGNAL_DELAY_S = STOP_GRACE_S + 60  # Slurm's SIGUSR2 this long before the time limit
 POLL_S = 0.1
+RAY_POLL_S = 1.0  # the Ray driver reads the runs' attempt lines this often
 LOCK_NAME = ".lock"  # ira/main.py's workdir lock
 SLURM_JOB_NAME = "ira-sweep"  # every array's job name
 SLURM_RECORD = "slurm.json"  # in a run's workdir: the job id of its last Slurm submission
@@ -195,17 +200,54 @@ def interrupted(code: int) -> bool:
     return code < 0 or code in (130, 143)
 
 
-def ray_task(cmd: Command) -> tuple[int, float, str]:
-    """A Ray task: (exit status, seconds, host). Raises ChildProcessError when the run was
-    killed, which Ray retries (`retry_exceptions`); a failure of the run itself (bad
-    config, NaN) returns its status and is not retried."""
+ATTEMPTS = "ray_attempts.jsonl"  # in a run's workdir: each Ray attempt's start and end
+
+
+def _attempt_records(workdir: str, sweep: str) -> list[dict]:
+    """The lines of the run's ray_attempts.jsonl that sweep `sweep` wrote (complete ones)."""
+    try:
+        with open(os.path.join(workdir, ATTEMPTS)) as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return []
+    records = []
+    for ln in lines:
+        try:
+            r = json.loads(ln)
+        except ValueError:
+            continue  # a line cut short by a killed worker
+        if isinstance(r, dict) and r.get("sweep") == sweep:
+            records.append(r)
+    return records
+
+
+def _record_attempt(workdir: str, record: dict) -> None:
+    with open(os.path.join(workdir, ATTEMPTS), "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def ray_task(cmd: Command, sweep: str = "") -> tuple[int, float, str, int]:
+    """A Ray task: (exit status, seconds, host, attempt). Raises ChildProcessError when the
+    run was killed, which Ray retries (`retry_exceptions`); a failure of the run itself (bad
+    config, NaN) returns its status and is not retried. Each attempt writes a start and an
+    end line to the run's ray_attempts.jsonl (tagged `sweep`; the end is missing where the
+    worker died), which the driver prints in order: the task itself prints nothing."""
     host, t0 = socket.gethostname(), time.time()
+    os.makedirs(cmd.workdir, exist_ok=True)
+    attempt = 1 + sum(r.get("event") == "start" for r in _attempt_records(cmd.workdir, sweep))
     resuming = os.path.exists(os.path.join(cmd.workdir, "checkpoint.pt"))
-    print(f"{'resuming' if resuming else 'starting'} {cmd.name} on {host}", flush=True)
-    code = Run(cmd)()
+    _record_attempt(cmd.workdir, {"sweep": sweep, "attempt": attempt, "event": "start",
+                                  "time": t0, "host": host, "pid": os.getpid(),
+                                  "resuming": resuming})
+    code = None
+    try:
+        code = Run(cmd)()
+    finally:  # code None: cancelled (Ctrl-C on the driver) or an error in the worker
+        _record_attempt(cmd.workdir, {"sweep": sweep, "attempt": attempt, "event": "end",
+                                      "time": time.time(), "code": code})
     if interrupted(code):
         raise ChildProcessError(f"{cmd.name}: the training process was stopped (exit {code})")
-    return code, time.time() - t0, host
+    return code, time.time() - t0, host, attempt
 
 
 class SlurmTask:
@@ -257,15 +299,18 @@ class RayBackend:
         t0 = time.time()
         if self.address and self.address != "auto":
             reachable(self.address)
+        # log_to_driver=False: the workers' and raylets' lines would reach this terminal late
+        # and out of order (a retry's start before the failure it follows); each run's
+        # attempts are printed by this driver from its ray_attempts.jsonl instead (AttemptLog)
         try:
             if self.address:
-                ray.init(address=self.address, logging_level="warning")
+                ray.init(address=self.address, logging_level="warning", log_to_driver=False)
             else:
                 # Ray starts its workers at niceness 15 by default, below anything else on
                 # the machine; the runs get the sweep's own (and --nice on top)
                 os.environ.setdefault("RAY_worker_niceness", "0")
                 ray.init(num_cpus=self.num_cpus, include_dashboard=False,
-                         logging_level="warning")
+                         logging_level="warning", log_to_driver=False)
         except ConnectionError as e:
             raise SystemExit(f"error: cannot reach the Ray cluster at {self.address} ({e}): "
                              "start it (ray start --head) or leave --ray_address out for a "
@@ -276,27 +321,41 @@ class RayBackend:
               f"({cpus:.0f} CPUs) in {time.time() - t0:.1f} s", flush=True)
         task = ray.remote(max_retries=self.retries,
                           retry_exceptions=[ChildProcessError])(ray_task)
+        sweep = f"{socket.gethostname()}-{os.getpid()}-{time.time():.6f}"  # this sweep's tag
+        logs = [AttemptLog(c, sweep, self.retries + 1) for c in cmds]
         refs = {task.options(num_cpus=1, name=c.name,
-                             num_gpus=self.gpus_per_run if c.wants_cuda() else 0).remote(c): i
-                for i, c in enumerate(cmds)}
+                             num_gpus=self.gpus_per_run if c.wants_cuda() else 0
+                             ).remote(c, sweep): i for i, c in enumerate(cmds)}
         codes: list[int | None] = [None] * len(cmds)
         pending = list(refs)
+
+        def say(indices) -> None:  # the runs' new attempt lines, each run's in order
+            for i in indices:
+                for line in logs[i].poll():
+                    print(line, flush=True)
+
         try:
             while pending:
-                done, pending = ray.wait(pending, num_returns=1)
+                say(refs[r] for r in pending)
+                done, pending = ray.wait(pending, num_returns=1, timeout=RAY_POLL_S)
                 for ref in done:
                     i = refs[ref]
                     try:
-                        codes[i], seconds, host = ray.get(ref)
-                        state = "finished" if codes[i] == 0 else "FAILED"
-                        print(f"{state} {cmds[i].name} on {host} (exit {codes[i]}, "
-                              f"{seconds:.0f} s)", flush=True)
+                        codes[i], seconds, host, attempt = ray.get(ref)
                     except ray.exceptions.RayError as e:  # retries used up
                         codes[i] = 1
-                        print(f"FAILED {cmds[i].name} after {self.retries} retries: "
+                        say([i])
+                        tries = logs[i].attempts() or self.retries + 1
+                        print(f"FAILED {cmds[i].name} after {tries} attempts: "
                               f"{str(e).strip().splitlines()[-1]}", flush=True)
+                        continue
+                    say([i])
+                    state = "finished" if codes[i] == 0 else "FAILED"
+                    print(f"{state} {cmds[i].name} on {host} (exit {codes[i]}, "
+                          f"{logs[i].summary(seconds, attempt)})", flush=True)
         except KeyboardInterrupt:
             busy = [cmds[refs[r]] for r in pending]
+            say(refs[r] for r in pending)
             print(f"interrupted: stopping {len(busy)} runs (each writes its checkpoint)",
                   flush=True)
             for ref in pending:
@@ -306,6 +365,56 @@ class RayBackend:
         finally:
             ray.shutdown()
         return codes
+
+
+class AttemptLog:
+    """The driver's view of one run's Ray attempts: the lines of its ray_attempts.jsonl that
+    this sweep wrote, as lines to print, each once and in the run's own order (a retry's
+    start after the end of the attempt before it), whatever order Ray's own logs take."""
+
+    def __init__(self, cmd: Command, sweep: str, max_attempts: int):
+        self.name, self.workdir, self.sweep = cmd.name, cmd.workdir, sweep
+        self.max_attempts = max_attempts
+        self.seen = 0  # records already turned into lines
+        self.starts: dict[int, dict] = {}
+        self.ends: dict[int, dict] = {}
+
+    def poll(self) -> list[str]:
+        records = _attempt_records(self.workdir, self.sweep)
+        new, self.seen = records[self.seen:], len(records)
+        lines = []
+        for r in new:
+            n = r.get("attempt", 0)
+            if r.get("event") == "start":
+                if n > 1 and n - 1 in self.starts and n - 1 not in self.ends:
+                    lines.append(f"{self.name}: attempt {n - 1} ended without a word (its Ray "
+                                 "worker or node died); Ray retried it")
+                self.starts[n] = r
+                again = f" (attempt {n} of {self.max_attempts})" if n > 1 else ""
+                lines.append(f"{'resuming' if r.get('resuming') else 'starting'} {self.name} "
+                             f"on {r.get('host', '?')}{again}")
+            elif r.get("event") == "end":
+                self.ends[n] = r
+                code = r.get("code")
+                if isinstance(code, int) and interrupted(code):
+                    then = ("Ray retries it" if n < self.max_attempts
+                            else "no retries left")
+                    lines.append(f"{self.name}: attempt {n} stopped: the training process "
+                                 f"exited with status {code}; {then}")
+        return lines
+
+    def attempts(self) -> int:
+        return len(self.starts)
+
+    def summary(self, seconds: float, attempt: int) -> str:
+        """"123 s" or "123 s, 2 attempts": from the first attempt's start to the last one's
+        end (the waits between attempts included); the last attempt's own `seconds` where
+        no attempt lines could be read (a workdir the driver does not share)."""
+        if self.starts and self.ends:
+            seconds = (max(r["time"] for r in self.ends.values())
+                       - min(r["time"] for r in self.starts.values()))
+            attempt = max(attempt, self.attempts())
+        return f"{seconds:.0f} s" + (f", {attempt} attempts" if attempt > 1 else "")
 
 
 def reachable(address: str) -> None:
