@@ -299,9 +299,11 @@ class RayBackend:
         t0 = time.time()
         if self.address and self.address != "auto":
             reachable(self.address)
-        # log_to_driver=False: the workers' and raylets' lines would reach this terminal late
-        # and out of order (a retry's start before the failure it follows); each run's
-        # attempts are printed by this driver from its ray_attempts.jsonl instead (AttemptLog)
+        # log_to_driver=False: the workers' lines would reach this terminal late and out of
+        # order (a retry's start before the failure it follows), and without Ray's "will be
+        # retried" tracebacks; each run's attempts are printed by this driver from its
+        # ray_attempts.jsonl instead (AttemptLog). Ray still prints a lost worker's error.
+        os.environ.setdefault("RAY_enable_output_error_log_if_still_retry", "0")
         try:
             if self.address:
                 ray.init(address=self.address, logging_level="warning", log_to_driver=False)
