@@ -110,16 +110,19 @@ def list_runs(branch: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global REPO
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("command", choices=("save", "restore", "list"))
     parser.add_argument("--root", default=os.path.join(REPO, "runs"))
     parser.add_argument("--branch", default=BRANCH)
+    parser.add_argument("--repo", default=REPO, help="the git repository that holds the branch")
     parser.add_argument("--every", type=float, default=0.0,
                         help="save: seconds between snapshots, repeated until killed")
     parser.add_argument("--force", action="store_true", help="restore into a non-empty root")
     args = parser.parse_args(argv)
     args.root = os.path.abspath(args.root)
+    REPO = os.path.abspath(args.repo)
     if args.command == "save":
         if args.every <= 0:
             save(args.root, args.branch)
