@@ -168,20 +168,27 @@ def test_second_process_on_the_same_workdir_is_refused(tmp_path):
 
 def test_files_that_cannot_be_moved_aside_are_one_error(tmp_path, monkeypatch):
     """A fresh start moves the old run's files aside; if that fails (a read-only mount, a
-    directory owned by someone else), the user gets a UsageError main prints as one line."""
-    import shutil
-
+    directory owned by someone else), the user gets a UsageError main prints as one line,
+    and whatever was moved already goes back: no file lost, no empty previous-<time>/."""
     from ira import main
 
-    (tmp_path / "mcap").mkdir()
+    (tmp_path / "mcap").mkdir()  # empty: no earlier run's files, so it stays where it is
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1}\n')
+    real_rename, calls = os.rename, []
 
-    def refuse(src, dst):
-        raise PermissionError(13, "Permission denied", src)
+    def refuse_second(src, dst):  # the first file moves, the second cannot
+        calls.append(src)
+        if len(calls) == 2:
+            raise PermissionError(13, "Permission denied", src)
+        real_rename(src, dst)
 
-    monkeypatch.setattr(shutil, "move", refuse)
-    with pytest.raises(main.UsageError, match="cannot move the previous run's files") as e:
+    monkeypatch.setattr(os, "rename", refuse_second)
+    with pytest.raises(main.UsageError, match="cannot move the previous run's") as e:
         main._move_aside(str(tmp_path))
     assert "\n" not in str(e.value) and "--workdir" in str(e.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json", "mcap", "metrics.jsonl"]
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"step": 1}\n'
 
 
 def test_full_disk_before_the_first_checkpoint_says_a_rerun_starts_over(tmp_path):

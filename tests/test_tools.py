@@ -481,18 +481,23 @@ def test_bench_run_stamps_and_leaves_the_environment_alone(tmp_path):
     assert probe.stdout.strip() == "None", probe.stderr
 
 
-def test_sacct_errors_without_accounting_are_one_note(capsys):
-    import logging
-
-    sys.path.insert(0, os.path.join(ROOT, "tools"))
-    import sweep_backends
-
-    f = sweep_backends.quiet_sacct()
-    assert sweep_backends.quiet_sacct() is f  # installed once
-    log = logging.getLogger("submitit")
-    for call in (1, 2, 3):
-        log.warning(f"Call #{call} - Bypassing sacct error Command 'sacct' returned non-zero "
-                    "exit status 1., status may be inaccurate.")
-    out, err = capsys.readouterr()
-    assert out.count("note: sacct fails here") == 1 and "Bypassing" not in out + err
-    log.removeFilter(f)
+def test_sacct_errors_without_accounting_are_one_note():
+    # In a child process: submitit binds its log handlers to sys.stdout/sys.stderr at
+    # import, which inside pytest are capture buffers that are closed later.
+    code = """
+import logging
+from tools import sweep_backends
+f = sweep_backends.quiet_sacct()
+assert sweep_backends.quiet_sacct() is f  # installed once
+log = logging.getLogger("submitit")
+log.warning("Job 8_0 started")  # other warnings pass
+for call in (1, 2, 3):
+    log.warning(f"Call #{call} - Bypassing sacct error Command 'sacct' returned non-zero "
+                "exit status 1., status may be inaccurate.")
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.count("note: sacct fails here") == 1
+    assert "Bypassing" not in p.stdout + p.stderr
+    assert "Job 8_0 started" in p.stdout + p.stderr
