@@ -1,4 +1,4 @@
-"""The bad-input table of WORKSPACE.md: each failure is one line, a non-zero exit, and the
+"""The bad-input table (docs/bad-input.md): each failure is one line, a non-zero exit, and the
 data written before it is intact. (Config mistakes are in test_main.py / test_config.py.)"""
 
 import os

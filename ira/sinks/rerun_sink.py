@@ -773,7 +773,7 @@ _LOW_SPACE = 1 << 20  # bytes free below which a failed write is taken for a ful
 # A flush waits at most this long. Rerun 0.41's file sink can wait forever otherwise: when
 # its writer thread dies on ENOSPC while a flush command is still queued behind the data it
 # failed on, nothing ever answers that command (seen once in the test suite, stack in
-# WORKSPACE.md). The timeout's RuntimeError goes through _WriteErrors like the writer's own.
+# docs/bad-input.md). The timeout's RuntimeError goes through _WriteErrors like the writer's own.
 FLUSH_TIMEOUT_S = 120.0
 
 
