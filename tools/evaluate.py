@@ -13,7 +13,7 @@ resets of one environment seeded with --seed (the run's own evaluations used see
 its training seed). Prints the mean +- std (np.std) and every episode's return.
 
 --video writes the first episode, one frame every --stride policy steps at real time, as
-MP4 (or GIF by the name's extension), through MuJoCo's off-screen renderer (README,
+MP4 (or GIF by the name's extension), through MuJoCo's off-screen renderer (docs/setup.md,
 "Off-screen rendering"); --mcap DIR writes every episode as an MCAP file
 (`tools/replay_mcap.py` reads them); --export writes the deterministic policy as TorchScript
 (obs [B, O] float32 -> action [B, A] in [-1, 1]; not for ALH, whose action depends on a

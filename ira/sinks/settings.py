@@ -15,7 +15,7 @@ from ira.configlib import ConfigError
 MAX_RENDER_HEIGHT, MAX_RENDER_WIDTH = 480, 640  # the suite's off-screen buffer
 COMPRESSIONS = ("zstd", "lz4", "none")
 WANDB_MODES = ("online", "offline", "disabled")
-# The optional sinks' packages: requirements-extras.txt (README, "What a run writes").
+# The optional sinks' packages: requirements-extras.txt (docs/recordings.md, "TensorBoard and W&B").
 EXTRAS_COMMAND = ".venv/bin/pip install -r requirements-extras.txt -c requirements.lock"
 
 
