@@ -301,8 +301,8 @@ def test_ray_grid_survives_ctrl_c_a_killed_run_and_a_lost_worker(tmp_path, refer
     for name, wd, end in (
             (NAMES[0], a, "attempt 1 stopped: the training process exited with status -9; "
              "Ray retries it"),
-            (NAMES[1], b, "attempt 1 ended without a word (its Ray worker or node died); Ray "
-             "retried it")):
+            (NAMES[1], b, f"attempt 1 ended without a word (its Ray worker, pid {worker_b.pid} "
+             f"on {socket.gethostname()}, or its node died); Ray retried it")):
         # the run's lines in its own order: start, how it ended, the retry, the result
         mine = [ln for ln in lines if name in ln]
         assert mine[:3] == [f"resuming {name} on {host}", f"{name}: {end}",
@@ -351,6 +351,137 @@ def test_slurm_array_requeues_a_preempted_run(tmp_path, reference):
         with open(wd / "slurm.json") as f:
             record = json.load(f)
         assert record["cluster"] == "local" and record["job_id"], record
+
+
+@needs_cluster
+def test_slurm_wait_reports_a_cancelled_run_and_the_same_command_resumes_it(tmp_path,
+                                                                              reference):
+    """`scancel JOB`: Slurm sends SIGTERM to every process of the task (submitit's task lets
+    it pass; the run writes its checkpoint and exits 143). --wait says so in one line, and the
+    same command again resumes the run to the uninterrupted grid's evaluations."""
+    root = tmp_path / "grid"
+    a, b = (root / n for n in NAMES)
+    driver = sweep(root, "--backend=slurm", "--slurm_cluster=local", "--wait")
+    trainer = wait_for_progress(a, 500, driver)
+    task = trainer.parent()
+    assert "submitit.core._submit" in task.cmdline(), task.cmdline()
+    for p in (task, trainer):
+        p.send_signal(signal.SIGTERM)
+    finish(driver, root, code=1)
+    print(output(root))
+    failed = [ln for ln in output(root).splitlines() if ln.startswith(f"FAILED {NAMES[0]}: ")]
+    assert len(failed) == 1, output(root)
+    assert re.fullmatch(
+        rf"FAILED {NAMES[0]}: the run exited with status 143; Slurm state \w+; the run's last "
+        r"line: stopped at step \d+ \(frame \d+\) with a checkpoint; rerun the same command "
+        "to resume it from its checkpoint", failed[0]), failed[0]
+    assert f"finished {NAMES[1]}" in output(root)
+    assert last_step(a) < NUM_STEPS and "resuming" not in stdout_log(a)
+    finish(sweep(root, "--backend=slurm", "--slurm_cluster=local", "--wait"), root)
+    print(output(root))
+    assert output(root).splitlines()[0] == "2 runs, 1 finished, 0 running elsewhere, 1 to run"
+    assert f"resuming {a} from step" in stdout_log(a)
+    for name, wd in zip(NAMES, (a, b)):
+        assert evals(wd) == reference[name], name
+
+
+class FakeJob:
+    def __init__(self, state):
+        self._state = state
+
+    @property
+    def state(self):
+        if self._state is None:
+            raise RuntimeError("sacct: Slurm accounting storage is disabled")
+        return self._state
+
+
+def test_a_failed_array_task_is_one_line_with_the_exit_status(tmp_path):
+    """What --wait prints for an array task that ended without finishing its run: the exit
+    status where the task reported it, Slurm's state, the run's last line, what to do."""
+    sys.path.insert(0, ROOT)
+    from tools import sweep_backends as sb
+
+    wd = tmp_path / "run"
+    wd.mkdir()
+    cmd = sb.Command("cheetah-run/td3/seed0", ["true"], {}, str(wd), ROOT)
+
+    def trace(code):  # submitit's FailedJobError text around SlurmTask's error
+        return RuntimeError(
+            "Job (task=0) failed during processing with trace:\n----------------------\n"
+            "Traceback (most recent call last):\n  ...\nChildProcessError: "
+            f"cheetah-run/td3/seed0 exited with status {code}: see {wd}/stdout.log\n"
+            "----------------------\nYou can check full logs with 'job.stderr(0)'")
+
+    (wd / "stdout.log").write_text(
+        "step 700 ...\nstopped at step 700 (frame 1400) with a checkpoint: resume with "
+        "./run python -m ira.main --workdir=x\n")
+    (wd / "checkpoint.pt").write_bytes(b"")
+    assert sb.failure(FakeJob("CANCELLED"), trace(143), cmd) == (
+        "the run exited with status 143; Slurm state CANCELLED; the run's last line: stopped "
+        "at step 700 (frame 1400) with a checkpoint; rerun the same command to resume it "
+        "from its checkpoint")
+    # no accounting, and a task killed before it reported (no status in the error)
+    assert sb.failure(FakeJob(None), RuntimeError("Job 8_0 has not produced any output "
+                                                  "(state: UNKNOWN)"), cmd) == (
+        "Slurm state UNKNOWN; the run's last line: stopped at step 700 (frame 1400) with a "
+        "checkpoint; rerun the same command to resume it from its checkpoint")
+    # a run that failed by itself: rerunning would not help
+    (wd / "stdout.log").write_text("error: --config.agent.lr=-1: must be positive\n")
+    assert sb.failure(FakeJob("FAILED"), trace(2), cmd) == (
+        "the run exited with status 2; Slurm state FAILED; the run's last line: error: "
+        f"--config.agent.lr=-1: must be positive; see {wd}/stdout.log; rerunning repeats the "
+        "failure until its cause is fixed")
+    # stopped before its first checkpoint: a rerun starts it again
+    (wd / "checkpoint.pt").unlink()
+    (wd / "stdout.log").write_text("step 50 ...\n")
+    assert sb.failure(FakeJob("CANCELLED"), trace(-9), cmd).endswith(
+        "the run's last line: step 50 ...; rerun the same command to start it again (it wrote "
+        "no checkpoint yet)")
+
+
+def test_ray_attempt_lines_come_in_each_runs_order(tmp_path):
+    """The driver's lines for one run from its ray_attempts.jsonl, however late it reads
+    them: start, how the attempt ended, the retry, and seconds over all attempts; lines of
+    another sweep and a line cut short are ignored."""
+    sys.path.insert(0, ROOT)
+    from tools import sweep_backends as sb
+
+    wd = tmp_path / "run"
+    wd.mkdir()
+    cmd = sb.Command("cheetah-run/td3/seed0", ["true"], {}, str(wd), ROOT)
+    log = sb.AttemptLog(cmd, "S", max_attempts=4)
+    assert log.poll() == [] and log.summary(12.4, 1) == "12 s"  # nothing written yet
+
+    def write(*records):
+        with open(wd / sb.ATTEMPTS, "a") as f:
+            for r in records:
+                f.write(r if isinstance(r, str) else json.dumps(r) + "\n")
+
+    write({"sweep": "OLD", "attempt": 1, "event": "start", "time": 1.0, "host": "n0",
+           "pid": 7, "resuming": False},
+          {"sweep": "S", "attempt": 1, "event": "start", "time": 100.0, "host": "n1", "pid": 11,
+           "resuming": False})
+    assert log.poll() == ["starting cheetah-run/td3/seed0 on n1"]
+    assert log.poll() == []  # each line once
+    write({"sweep": "S", "attempt": 1, "event": "end", "time": 130.0, "code": -9},
+          {"sweep": "S", "attempt": 2, "event": "start", "time": 135.0, "host": "n2", "pid": 12,
+           "resuming": True},  # worker 12 dies: no end line for attempt 2
+          {"sweep": "S", "attempt": 3, "event": "start", "time": 170.0, "host": "n2", "pid": 13,
+           "resuming": True},
+          '{"sweep": "S", "attempt": 3, "ev')  # cut short by a killed worker
+    assert log.poll() == [
+        "cheetah-run/td3/seed0: attempt 1 stopped: the training process exited with status -9;"
+        " Ray retries it",
+        "resuming cheetah-run/td3/seed0 on n2 (attempt 2 of 4)",
+        "cheetah-run/td3/seed0: attempt 2 ended without a word (its Ray worker, pid 12 on n2, "
+        "or its node died); Ray retried it",
+        "resuming cheetah-run/td3/seed0 on n2 (attempt 3 of 4)"]
+    sb._record_attempt(str(wd), {"sweep": "S", "attempt": 3, "event": "end", "time": 200.0,
+                                 "code": 0})  # (after the cut line: on a line of its own)
+    assert log.poll() == []
+    # from the first start (100) to the last end (200), not the last attempt's 30 s
+    assert log.attempts() == 3 and log.summary(30.2, 3) == "100 s, 3 attempts"
 
 
 def test_a_run_another_sweep_took_after_the_plan_is_skipped(tmp_path, capsys):

@@ -40,6 +40,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -222,8 +223,11 @@ def _attempt_records(workdir: str, sweep: str) -> list[dict]:
 
 
 def _record_attempt(workdir: str, record: dict) -> None:
-    with open(os.path.join(workdir, ATTEMPTS), "a") as f:
-        f.write(json.dumps(record) + "\n")
+    """Appends one line (in one write); after a line cut short, on a line of its own."""
+    with open(os.path.join(workdir, ATTEMPTS), "ab+") as f:
+        size = f.seek(0, os.SEEK_END)
+        cut = size > 0 and f.seek(size - 1) >= 0 and f.read(1) != b"\n"
+        f.write((("\n" if cut else "") + json.dumps(record) + "\n").encode())
 
 
 def ray_task(cmd: Command, sweep: str = "") -> tuple[int, float, str, int]:
@@ -389,8 +393,10 @@ class AttemptLog:
             n = r.get("attempt", 0)
             if r.get("event") == "start":
                 if n > 1 and n - 1 in self.starts and n - 1 not in self.ends:
+                    last = self.starts[n - 1]  # its pid: the one in Ray's "worker died" line
                     lines.append(f"{self.name}: attempt {n - 1} ended without a word (its Ray "
-                                 "worker or node died); Ray retried it")
+                                 f"worker, pid {last.get('pid', '?')} on "
+                                 f"{last.get('host', '?')}, or its node died); Ray retried it")
                 self.starts[n] = r
                 again = f" (attempt {n} of {self.max_attempts})" if n > 1 else ""
                 lines.append(f"{'resuming' if r.get('resuming') else 'starting'} {self.name} "
@@ -434,8 +440,12 @@ def reachable(address: str) -> None:
 
 
 def failure(job, error: Exception, cmd: Command) -> str:
-    """Why an array task ended without finishing its run, in one line: Slurm's state (when
-    sacct knows it), the run's last line (its stdout.log), and what to do."""
+    """Why an array task ended without finishing its run, in one line: the run's exit status
+    (from SlurmTask's error in submitit's trace; missing where the task itself was killed
+    before it could report), Slurm's state (when sacct knows it), the run's last line (its
+    stdout.log), and what to do."""
+    found = re.search(r" exited with status (-?\d+): see ", str(error))
+    status = f"the run exited with status {found[1]}; " if found else ""
     try:
         state = job.state  # CANCELLED, FAILED, TIMEOUT, ... (UNKNOWN without accounting)
     except Exception:  # noqa: BLE001 - status lookups may fail in many ways
@@ -447,8 +457,13 @@ def failure(job, error: Exception, cmd: Command) -> str:
             lines = [ln.strip() for ln in f if ln.strip()]
         last = lines[-1] if lines else ""
     detail = last.split(": resume with")[0] or (str(error).strip().splitlines() or ["?"])[-1]
-    return (f"Slurm state {state}; the run's last line: {detail[:200]}; rerun the same command "
-            "to resume it from its checkpoint")
+    if found and not interrupted(int(found[1])):  # the run failed by itself (exit 2-4)
+        then = f"see {log}; rerunning repeats the failure until its cause is fixed"
+    elif os.path.exists(os.path.join(cmd.workdir, "checkpoint.pt")):
+        then = "rerun the same command to resume it from its checkpoint"
+    else:
+        then = "rerun the same command to start it again (it wrote no checkpoint yet)"
+    return f"{status}Slurm state {state}; the run's last line: {detail[:200]}; {then}"
 
 
 def wait_released(cmds: list[Command], timeout: float = STOP_GRACE_S + 15) -> None:
