@@ -380,6 +380,7 @@ def test_slurm_wait_reports_a_cancelled_run_and_the_same_command_resumes_it(tmp_
     finish(sweep(root, "--backend=slurm", "--slurm_cluster=local", "--wait"), root)
     print(output(root))
     assert output(root).splitlines()[0] == "2 runs, 1 finished, 0 running elsewhere, 1 to run"
+    assert "submitted 1 run: job " in output(root)
     assert f"resuming {a} from step" in stdout_log(a)
     for name, wd in zip(NAMES, (a, b)):
         assert evals(wd) == reference[name], name

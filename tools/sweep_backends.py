@@ -570,7 +570,8 @@ class SlurmBackend:
                 jobs[i] = job
                 record_submission(cmds[i].workdir, job.job_id, self.cluster, self.folder)
             ids = sorted({j.job_id.split("_")[0] for j in array})  # one id per Slurm array
-            print(f"submitted {len(idx)} runs{' with a GPU each' if gpus else ''}: job "
+            runs = f"{len(idx)} run{'' if len(idx) == 1 else 's'}"
+            print(f"submitted {runs}{' with a GPU each' if gpus else ''}: job "
                   f"{', '.join(ids)} (submitit's files in {self.folder})", flush=True)
         if not self.wait:
             print("the runs go on without this command: see them with the same command and "
