@@ -501,3 +501,36 @@ for call in (1, 2, 3):
     assert p.stdout.count("note: sacct fails here") == 1
     assert "Bypassing" not in p.stdout + p.stderr
     assert "Job 8_0 started" in p.stdout + p.stderr
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_submitits_sacct_polls_without_accounting_print_one_note(tmp_path, quiet):
+    """submitit's own status poll (SlurmInfoWatcher.update, what --wait runs) against a sacct
+    that fails as it does without accounting: with quiet_sacct, one note and neither
+    submitit's warnings nor sacct's stderr; without it (the control), both on every poll."""
+    pytest.importorskip("submitit")
+    fake = tmp_path / "sacct"
+    fake.write_text("#!/bin/sh\necho 'sacct: error: Slurm accounting storage is disabled' >&2\n"
+                    "exit 1\n")
+    fake.chmod(0o755)
+    code = f"""
+from tools import sweep_backends
+if {quiet}:
+    sweep_backends.quiet_sacct()
+from submitit.slurm.slurm import SlurmInfoWatcher
+w = SlurmInfoWatcher()
+w.register_job("8_0")
+for _ in range(3):
+    w.update()
+print("state", w.get_state("8_0"))
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120, env={**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}"})
+    assert p.returncode == 0, p.stderr
+    both = p.stdout + p.stderr
+    assert "state UNKNOWN" in p.stdout
+    if quiet:
+        assert p.stdout.count("note: sacct fails here") == 1
+        assert "Bypassing" not in both and "accounting storage is disabled" not in both, both
+    else:
+        assert both.count("Bypassing sacct error") >= 3 and "storage is disabled" in both, both
