@@ -386,6 +386,30 @@ def test_slurm_wait_reports_a_cancelled_run_and_the_same_command_resumes_it(tmp_
         assert evals(wd) == reference[name], name
 
 
+def test_a_second_copy_of_a_run_waits_for_its_lock_then_exits(tmp_path, monkeypatch):
+    """A copy of a run (a second submission of a queued array) that starts while another
+    holds the workdir waits LOCK_WAIT_S (a previous try may be writing its checkpoint),
+    then its ira.main exits with status 2, "another process is training" (docs/cluster.md);
+    the holder is left alone."""
+    sys.path.insert(0, ROOT)
+    from tools import sweep as sw
+
+    monkeypatch.setattr(sw.backends, "LOCK_WAIT_S", 1.0)
+    job = sw.make_jobs(str(tmp_path), ["cartpole_balance"], ["td3"], [0], {"td3": NUM_STEPS},
+                       {"": []}, [])[0]
+    workdir = tmp_path / job.name
+    workdir.mkdir(parents=True)
+    holder = hold_lock(workdir)
+    try:
+        with pytest.raises(ChildProcessError, match=" exited with status 2: see "):
+            sw.backends.SlurmTask()(sw.command(job, 1, 0))
+        assert holder.poll() is None  # the first copy goes on
+    finally:
+        holder.kill()
+    assert "another process is training" in stdout_log(workdir)
+    assert not (workdir / "metrics.jsonl").exists()
+
+
 class FakeJob:
     def __init__(self, state):
         self._state = state
@@ -427,12 +451,11 @@ def test_a_failed_array_task_is_one_line_with_the_exit_status(tmp_path):
                                                   "(state: UNKNOWN)"), cmd) == (
         "Slurm state UNKNOWN; the run's last line: stopped at step 700 (frame 1400) with a "
         "checkpoint; rerun the same command to resume it from its checkpoint")
-    # a run that failed by itself: rerunning would not help
+    # a run that failed by itself (a bad flag; or a copy that found its workdir locked)
     (wd / "stdout.log").write_text("error: --config.agent.lr=-1: must be positive\n")
     assert sb.failure(FakeJob("FAILED"), trace(2), cmd) == (
         "the run exited with status 2; Slurm state FAILED; the run's last line: error: "
-        f"--config.agent.lr=-1: must be positive; see {wd}/stdout.log; rerunning repeats the "
-        "failure until its cause is fixed")
+        f"--config.agent.lr=-1: must be positive; it failed by itself: see {wd}/stdout.log")
     # stopped before its first checkpoint: a rerun starts it again
     (wd / "checkpoint.pt").unlink()
     (wd / "stdout.log").write_text("step 50 ...\n")

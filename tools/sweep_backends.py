@@ -458,7 +458,7 @@ def failure(job, error: Exception, cmd: Command) -> str:
         last = lines[-1] if lines else ""
     detail = last.split(": resume with")[0] or (str(error).strip().splitlines() or ["?"])[-1]
     if found and not interrupted(int(found[1])):  # the run failed by itself (exit 2-4)
-        then = f"see {log}; rerunning repeats the failure until its cause is fixed"
+        then = f"it failed by itself: see {log}"
     elif os.path.exists(os.path.join(cmd.workdir, "checkpoint.pt")):
         then = "rerun the same command to resume it from its checkpoint"
     else:
