@@ -8,6 +8,7 @@ a Ray cluster or Slurm.
   python tools/sweep.py ... --backend=ray                      # a local Ray (laptop)
   python tools/sweep.py ... --backend=ray --ray_address=auto   # an existing Ray cluster
   python tools/sweep.py ... --backend=slurm --slurm_partition=cpu --slurm_time=1440
+  python tools/sweep.py ... -- --device=cuda --config.ira.k=5  # after --: every run's ira.main
 
 Each run is `python -m ira.main` in its own workdir `<root>/<domain>-<task>/<name>/seed<s>`,
 with one thread (OMP_NUM_THREADS=1, --threads=1) and its output in `stdout.log` there. A run
