@@ -6,7 +6,9 @@
  * deterministic policy gradient through Q1 (Eq. 2), Adam (ira/optim.py's FlatAdam) and the
  * Polyak average of the targets; with neighbours from the retrieval (IRA, NNTD3): their
  * ranking by min_i Q'_i in one target-critic pass (Eq. 7), RDE (Eq. 9) and GAG (Eq. 12);
- * PEER's representation term (He et al. 2023; losses.peer_loss) in RDE's place.
+ * PEER's representation term (He et al. 2023; losses.peer_loss) in RDE's place. Each loss
+ * term is one function named as its ira/losses.py counterpart, with its value and its
+ * gradient w.r.t. its inputs ("the loss terms" below; SAC's in the SAC section).
  * The matrix products call the BLAS sgemm_ that PyTorch itself uses (its address comes
  * from ira/native_update.py); the rest is done in a few fused loops with no per-operation
  * dispatch: bias + ReLU after each product, bias gradients accumulated in the ReLU backward,
@@ -984,6 +986,147 @@ static void rank_neighbours(const upd_net *n, const upd_call *c, const work *wk,
     }
 }
 
+/* ------------------------------------------------------------------ the loss terms
+ * Each term of ira/losses.py that the kernel computes is one function here, named as there:
+ * its value and its gradient with respect to its inputs (the networks' backward passes are
+ * critic_backward and actor_backward; SAC's terms, with gaussian_backward, are in the SAC
+ * section). Equation numbers as in losses.py: the IRA paper's (Eq. 2, 7, 9, 10, 12), TD3's
+ * target from Fujimoto et al. (2018). Values that are only reported (the metrics) are summed
+ * in double, in row order; rank_neighbours above is losses.rank_neighbours (Eq. 7). */
+
+/* losses.smoothed_target_action: TD3's target policy smoothing, in place on a [count] (the
+ * target actor's pi'(s')): clip(a + clip(noise_std eps, -c, c), -1, 1), eps = noise [count]
+ * standard normal draws; noise_std = 0 (DDPG's target) leaves a as it is. */
+static void smoothed_target_action(float *a, const float *noise, int64_t count,
+                                   float noise_std, float noise_clip) {
+    if (noise_std == 0.0f) return;
+    for (int64_t i = 0; i < count; i++) {
+        float eps = noise[i] * noise_std;
+        eps = eps < -noise_clip ? -noise_clip : (eps > noise_clip ? noise_clip : eps);
+        const float v = a[i] + eps;
+        a[i] = v < -1.0f ? -1.0f : (v > 1.0f ? 1.0f : v);
+    }
+}
+
+/* The running min over the critics of a target (clipped double Q): y [B] = q on the first
+ * member (first != 0), else min(y, q). */
+static void min_over_critics(float *y, const float *q, int B, int first) {
+    for (int r = 0; r < B; r++) y[r] = (first || q[r] < y[r]) ? q[r] : y[r];
+}
+
+/* losses.td_target: y = r + gamma discount min_i Q'_i(s', a') (Eq. 10's y; Eq. 1 for DDPG),
+ * in place on y [B], which holds min_i Q'_i(s', a') on entry. Returns sum_b y (for M_Y). */
+static double td_target(float *y, const float *reward, const float *discount, float gamma,
+                        int B) {
+    double ysum = 0.0;
+    for (int r = 0; r < B; r++) {
+        y[r] = reward[r] + gamma * discount[r] * y[r];
+        ysum += y[r];
+    }
+    return ysum;
+}
+
+/* losses.critic_td_loss for one critic i: mean_b (Q_i(s_b, a_b) - y_b)^2, the TD part of
+ * Eq. 10 (the loss sums it over the critics), returned; its gradient d/dq [B] =
+ * 2 (Q_i - y) / B into dq (y is a constant). */
+static double critic_td_loss(const float *q, const float *y, int B, float *dq) {
+    double sq = 0.0;
+    for (int r = 0; r < B; r++) {
+        const float diff = q[r] - y[r];
+        dq[r] = 2.0f * diff / (float)B;
+        sq += (double)diff * diff;
+    }
+    return sq / B;
+}
+
+/* sum_b q[b] in double (the metrics' means) */
+static double row_sum(const float *q, int B) {
+    double s = 0.0;
+    for (int r = 0; r < B; r++) s += q[r];
+    return s;
+}
+
+/* mean_b <phi_b, other_b> over B rows of H features, returned; its gradient w.r.t. phi,
+ * weight / B * other, into dphi [B, H] (other is a constant: target features). The per-
+ * critic part of rde_loss and peer_loss, which weigh the sum over critics by `weight`. */
+static double feature_inner(const float *phi, const float *other, int B, int H, float weight,
+                            float *dphi) {
+    double inner = 0.0;
+    for (int64_t i = 0; i < (int64_t)B * H; i++) {
+        inner += (double)phi[i] * other[i];
+        dphi[i] = weight / (float)B * other[i];
+    }
+    return inner / B;
+}
+
+/* losses.rde_loss for one critic i: representation discrepancy evolution, Eq. 9,
+ * alpha sum_i mean_b <phi(s, pi(s); theta_i), phi(s, a_sub; theta'_i)>: returns this
+ * critic's mean_b <.,.> (the term's value is alpha times the sum over critics); its gradient
+ * w.r.t. phi_policy [B, H], alpha / B * phi_sub_target, into dphi. RDE_REPLAY (the authors'
+ * code) passes the features at the replayed (s, a) as phi_policy. */
+static double rde_loss(const float *phi_policy, const float *phi_sub_target, int B, int H,
+                       float alpha, float *dphi) {
+    return feature_inner(phi_policy, phi_sub_target, B, H, alpha, dphi);
+}
+
+/* losses.peer_loss for one critic i: PEER (He et al., 2023),
+ * beta sum_i mean_b <phi(s, a; theta_i), phi(s', a'; theta'_i)> with a' the smoothed target
+ * action: returns this critic's mean_b <.,.> (the value is beta times the sum over critics);
+ * its gradient w.r.t. phi_current [B, H], beta / B * phi_next_target, into dphi. */
+static double peer_loss(const float *phi_current, const float *phi_next_target, int B, int H,
+                        float beta, float *dphi) {
+    return feature_inner(phi_current, phi_next_target, B, H, beta, dphi);
+}
+
+/* losses.q_scale: 1 / max(mean_b |Q_1(s, pi(s))|, 1e-6), the Q term's weight for
+ * ira.gag_scale "q" (TD3+BC's lambda with alpha = 1; a constant: no gradient). */
+static float q_scale(const float *q1, int B) {
+    double q1abs = 0.0;
+    for (int r = 0; r < B; r++) q1abs += fabs((double)q1[r]);
+    return (float)(1.0 / fmax(q1abs / B, 1e-6));
+}
+
+/* losses.actor_q_loss: -scale mean_b Q_1(s_b, pi(s_b)), the deterministic policy gradient's
+ * objective (Eq. 2), returned; its gradient d/dq1 [B] = -scale / B into dq where dq != NULL
+ * (scale is a constant: 1 in the paper, q_scale or q_grad_scale for ira.gag_scale). */
+static double actor_q_loss(const float *q1, int B, float scale, float *dq) {
+    if (dq)
+        for (int r = 0; r < B; r++) dq[r] = -scale / (float)B;
+    return -scale * row_sum(q1, B) / B;
+}
+
+/* losses.q_grad_scale: 1 / max(mean_b ||dQ_1(s_b, a)/da||, 1e-12) at a = pi(s), the Q
+ * term's weight for ira.gag_scale "grad" (a constant), from dpi [B, A], the gradient of
+ * actor_q_loss at scale 1 w.r.t. pi (dQ_1/da_b = -B dpi_b). */
+static float q_grad_scale(const float *dpi, int B, int A) {
+    double gq = 0.0;
+    for (int r = 0; r < B; r++) {
+        double nq = 0.0;
+        for (int j = 0; j < A; j++) {
+            const double d = (double)B * dpi[r * A + j];
+            nq += d * d;
+        }
+        gq += sqrt(nq);
+    }
+    return (float)(1.0 / fmax(gq / B, 1e-12));
+}
+
+/* losses.gag_penalty: greedy action guidance, the constraint term of Eq. 12,
+ * mu E_s ||pi(s) - a_opt||^2 (mean != 0: also averaged over the A action dims, the authors'
+ * form), returned; its gradient w.r.t. pi [B, A], mu 2 (pi - a_opt) / (B or B A), added into
+ * dpi (a_opt is a constant). */
+static double gag_penalty(const float *pi, const float *a_opt, int B, int A, float mu, int mean,
+                          float *dpi) {
+    const float per = mean ? (float)(B * A) : (float)B;
+    double gag = 0.0;
+    for (int i = 0; i < B * A; i++) {
+        const float diff = pi[i] - a_opt[i];
+        gag += (double)diff * diff;
+        dpi[i] += mu * 2.0f * diff / per;
+    }
+    return mu * gag / per;
+}
+
 /* One update. Returns 0; -1 without sgemm (or, in bf16, without the bf16 GEMM or the
  * twins); -2 if the call asks for more than the net was built for; -3 for SAC's net. */
 int upd_update(const upd_net *n, const upd_call *c) {
@@ -1004,28 +1147,16 @@ int upd_update(const upd_net *n, const upd_call *c) {
     actor_forward(n, n->atw, n->atb, staged(n, wk.next_obs, c->next_obs, (int64_t)B * O),
                   wk.tact);
     float *a_next = layer_out(n->asz, B, wk.tact, L - 1);
-    if (c->noise_std != 0.0f) {
-        for (int i = 0; i < B * A; i++) {
-            float eps = c->noise[i] * c->noise_std;
-            eps = eps < -c->noise_clip ? -c->noise_clip : (eps > c->noise_clip ? c->noise_clip : eps);
-            const float v = a_next[i] + eps;
-            a_next[i] = v < -1.0f ? -1.0f : (v > 1.0f ? 1.0f : v);
-        }
-    }
+    smoothed_target_action(a_next, c->noise, (int64_t)B * A, c->noise_std, c->noise_clip);
     concat(n, wk.x_next, c->next_obs, O, a_next, A, B);
     for (int e = 0; e < E; e++) {
         const float *q = critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact);
-        for (int r = 0; r < B; r++) y[r] = (e == 0 || q[r] < y[r]) ? q[r] : y[r];
+        min_over_critics(y, q, B, e == 0);
         if (c->rde == RDE_PEER)  /* keep phi'(s', a') [B, H], read where RDE reads phi_sub */
             memcpy(wk.phi_sub + (int64_t)e * B * H, layer_out(n->csz, B, wk.cact, L - 2),
                    sizeof(float) * B * H);
     }
-    double ysum = 0.0;
-    for (int r = 0; r < B; r++) {
-        y[r] = c->reward[r] + c->gamma * c->discount[r] * y[r];
-        ysum += y[r];
-    }
-    m[M_Y] = (float)(ysum / B);
+    m[M_Y] = (float)(td_target(y, c->reward, c->discount, c->gamma, B) / B);
     if (c->td_target)
         for (int r = 0; r < B; r++) c->td_target[r] = y[r];
 
@@ -1042,8 +1173,8 @@ int upd_update(const upd_net *n, const upd_call *c) {
                 c->a_opt[(int64_t)b * A + i] = c->neighbours[(int64_t)b * c->k * A + i];
     }
 
-    /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 (Eq. 10) + RDE (Eq. 9) or PEER (the
-     * same inner product at the replayed (s, a), against phi'(s', a') instead of a_sub's) */
+    /* ---- critic step: critic_td_loss (Eq. 10) + rde_loss (Eq. 9) or peer_loss (the same
+     * inner product at the replayed (s, a), against phi'(s', a') instead of a_sub's) */
     const int rows = rde == RDE_POLICY ? 2 * B : B;  /* rows B.. 2B are (s, pi(s)) */
     const int off = rde == RDE_POLICY ? B : 0;
     concat(n, wk.x, c->obs, O, c->action, A, B);
@@ -1053,26 +1184,15 @@ int upd_update(const upd_net *n, const upd_call *c) {
         float *acts = wk.cact + (int64_t)e * 2 * B * ac;
         part = PART_CRITIC_FWD;
         const float *q = critic_forward(n, n->cw, n->cb, e, wk.x, rows, acts);
-        double qsum = 0.0, sq = 0.0;
-        for (int r = 0; r < B; r++) {
-            const float diff = q[r] - y[r];
-            dq[r] = 2.0f * diff / (float)B;
-            sq += (double)diff * diff;
-            qsum += q[r];
-        }
+        td += critic_td_loss(q, y, B, dq);
         for (int r = B; r < rows; r++) dq[r] = 0.0f;
-        td += sq / B;
-        if (e < 2) m[M_Q1 + e] = (float)(qsum / B);
+        if (e < 2) m[M_Q1 + e] = (float)(row_sum(q, B) / B);
         const float *dphi = NULL;
-        if (rde) {
+        if (rde) {  /* phi_sub: phi'(s, a_sub) (RDE) or phi'(s', a') (PEER) */
             const float *phi = layer_out(n->csz, rows, acts, L - 2) + (int64_t)off * H;
-            const float *sub = wk.phi_sub + (int64_t)e * B * H;
-            double inner = 0.0;
-            for (int64_t i = 0; i < (int64_t)B * H; i++) {
-                inner += (double)phi[i] * sub[i];
-                wk.dphi[i] = c->alpha / (float)B * sub[i];
-            }
-            rde_sum += inner / B;
+            const float *other = wk.phi_sub + (int64_t)e * B * H;
+            rde_sum += rde == RDE_PEER ? peer_loss(phi, other, B, H, c->alpha, wk.dphi)
+                                       : rde_loss(phi, other, B, H, c->alpha, wk.dphi);
             dphi = wk.dphi;
         }
         part = PART_CRITIC_BWD;
@@ -1086,10 +1206,9 @@ int upd_update(const upd_net *n, const upd_call *c) {
          n->bf16 ? n->c_flat_h : NULL);
     if (!c->update_actor) return 0;
 
-    /* ---- actor step: -w_q mean_b Q1(s, pi(s)) (Eq. 2) + mu E_s ||pi(s) - a_opt||^2
-     * (Eq. 12). The paper: w_q = 1. ira.gag_scale "q": w_q = 1 / mean_b |Q1| (TD3+BC's
-     * normalisation); "grad": w_q = 1 / mean_b ||dQ1/da|| (losses.q_scale and
-     * losses.q_grad_scale compute the same in PyTorch). */
+    /* ---- actor step: actor_q_loss at weight w_q (Eq. 2) + gag_penalty (Eq. 12). The paper:
+     * w_q = 1. ira.gag_scale "q": w_q = q_scale, 1 / mean_b |Q1| (TD3+BC's normalisation);
+     * "grad": w_q = q_grad_scale, 1 / mean_b ||dQ1/da||. */
     const float *obs = staged(n, wk.obs, c->obs, (int64_t)B * O);
     part = PART_POLICY;
     if (!c->guided) actor_forward(n, n->aw, n->ab, obs, wk.aact);
@@ -1097,43 +1216,24 @@ int upd_update(const upd_net *n, const upd_call *c) {
     concat(n, wk.x, c->obs, O, pi, A, B);
     const float *q1 = critic_forward(n, n->cw, n->cb, 0, wk.x, B, wk.cact);
     const int scale = c->gag_scale;  /* applies guided or not, as agent.py */
-    double q1sum = 0.0, q1abs = 0.0;
-    for (int r = 0; r < B; r++) { q1sum += q1[r]; q1abs += fabs((double)q1[r]); }
-    float w_q = scale == GAG_SCALE_Q ? (float)(1.0 / fmax(q1abs / B, 1e-6)) : 1.0f;
-    for (int r = 0; r < B; r++) dq[r] = -w_q / (float)B;
+    float w_q = scale == GAG_SCALE_Q ? q_scale(q1, B) : 1.0f;
+    actor_q_loss(q1, B, w_q, dq);  /* its gradient ("grad" reweighs it below) */
     float *dx = wk.x_next;  /* (s', a') is done with: d loss / d (s, pi(s)) [B, I] */
     part = PART_Q1_BWD;
     critic_backward(n, n->cw, 0, wk.x, B, wk.cact, dq, NULL, NULL, dx, NULL, 0, 0, wk.g0, wk.g1);
     for (int r = 0; r < B; r++)
         for (int j = 0; j < A; j++) wk.dpi[r * A + j] = dx[(int64_t)r * I + O + j];
-    if (scale == GAG_SCALE_GRAD) {  /* dQ1/da_b = -B dpi_b here (w_q = 1 so far) */
-        double gq = 0.0;
-        for (int r = 0; r < B; r++) {
-            double nq = 0.0;
-            for (int j = 0; j < A; j++) {
-                const double d = (double)B * wk.dpi[r * A + j];
-                nq += d * d;
-            }
-            gq += sqrt(nq);
-        }
-        w_q = (float)(1.0 / fmax(gq / B, 1e-12));
+    if (scale == GAG_SCALE_GRAD) {  /* dpi is actor_q_loss's gradient at w_q = 1 so far */
+        w_q = q_grad_scale(wk.dpi, B, A);
         for (int i = 0; i < B * A; i++) wk.dpi[i] *= w_q;
     }
-    double gag = 0.0;
     const float w_g = c->guided ? c->mu : 0.0f;
-    if (c->guided) {
-        const float per = c->gag_mean ? (float)(B * A) : (float)B;
-        for (int i = 0; i < B * A; i++) {
-            const float diff = pi[i] - c->a_opt[i];
-            gag += (double)diff * diff;
-            wk.dpi[i] += w_g * 2.0f * diff / per;
-        }
-        gag = w_g * gag / per;
-    }
+    const double gag = c->guided ? gag_penalty(pi, c->a_opt, B, A, w_g, c->gag_mean, wk.dpi)
+                                 : 0.0;
     m[M_QW] = w_q;
     m[M_GAGW] = w_g;
     m[M_GAG] = (float)gag;
-    m[M_ACTOR] = (float)(-w_q * q1sum / B + gag);
+    m[M_ACTOR] = (float)(actor_q_loss(q1, B, w_q, NULL) + gag);
     part = PART_ACTOR_BWD;
     actor_backward(n, obs, wk.aact, wk.dpi, wk.g0, wk.g1);
     adam(n->a_flat, n->ag_flat, n->a_m, n->a_v, n->a_n, c, c->a_step, c->a_bias2_sqrt,
@@ -1155,52 +1255,101 @@ static inline float softplus_grad(float x) {
     return e / (e + 1.0f);
 }
 
+/* log_std = clamp(raw, log_std_min, log_std_max), SquashedGaussianActor's */
+static inline float clamp_log_std(const upd_net *n, float raw) {
+    return raw < n->log_std_min ? n->log_std_min : (raw > n->log_std_max ? n->log_std_max : raw);
+}
+
+/* losses.tanh_gaussian_log_prob for one row: log pi(a|s) of a = tanh(u), u ~ N(mean, std^2)
+ * (SAC's Appendix C, Eq. 21), sum_j -z_j^2 / 2 - log_std_j - log(2 pi) / 2
+ * - 2 (log 2 - u_j - softplus(-2 u_j)) with z = (u - mean) exp(-log_std) into z [A], in the
+ * same float operations as that PyTorch code; u, mean, raw (log_std before the clamp): [A].
+ * Its gradient is part of gaussian_backward. */
+static float tanh_gaussian_log_prob(const upd_net *n, const float *u, const float *mean,
+                                    const float *raw, int A, float *z) {
+    float gauss = 0.0f, corr = 0.0f;
+    for (int j = 0; j < A; j++) {
+        const float ls = clamp_log_std(n, raw[j]);
+        const float zi = (u[j] - mean[j]) * expf(-ls);
+        z[j] = zi;
+        gauss += -0.5f * (zi * zi) - ls - HALF_LOG_2PIF;
+        corr += 2.0f * (LOG_2F - u[j] - softplus(-2.0f * u[j]));
+    }
+    return gauss - corr;
+}
+
 /* SquashedGaussianActor.sample from the Gaussian head [B, 2A] (mean, raw log_std) and the
  * draws eps [B, A]: log_std = clamp(raw), u = mean + exp(log_std) eps, a = tanh(u) into act;
- * u, z = (u - mean) exp(-log_std) [B, A] and log pi(a|s) [B] (losses.tanh_gaussian_log_prob:
- * sum_j -z_j^2 / 2 - log_std_j - log(2 pi) / 2 - 2 (log 2 - u_j - softplus(-2 u_j))), in
- * the same float operations as that PyTorch code. Returns sum_b log pi. */
+ * u, z [B, A] and log pi(a|s) [B] (tanh_gaussian_log_prob). Returns sum_b log pi. */
 static double gaussian_sample(const upd_net *n, const float *head, const float *eps, float *u,
                               float *act, float *z, float *logp) {
     const int B = n->batch, A = n->asz[n->layers] / 2;
     double sum = 0.0;
     for (int r = 0; r < B; r++) {
         const float *mean = head + (int64_t)r * 2 * A, *raw = mean + A;
-        float gauss = 0.0f, corr = 0.0f;
+        const int64_t i0 = (int64_t)r * A;
         for (int j = 0; j < A; j++) {
-            const int64_t i = (int64_t)r * A + j;
-            float ls = raw[j];
-            ls = ls < n->log_std_min ? n->log_std_min : (ls > n->log_std_max ? n->log_std_max : ls);
-            const float ui = mean[j] + expf(ls) * eps[i];
-            const float zi = (ui - mean[j]) * expf(-ls);
-            u[i] = ui;
-            act[i] = tanhf(ui);
-            z[i] = zi;
-            gauss += -0.5f * (zi * zi) - ls - HALF_LOG_2PIF;
-            corr += 2.0f * (LOG_2F - ui - softplus(-2.0f * ui));
+            const float ui = mean[j] + expf(clamp_log_std(n, raw[j])) * eps[i0 + j];
+            u[i0 + j] = ui;
+            act[i0 + j] = tanhf(ui);
         }
-        logp[r] = gauss - corr;
+        logp[r] = tanh_gaussian_log_prob(n, u + i0, mean, raw, A, z + i0);
         sum += logp[r];
     }
     return sum;
 }
 
-/* d loss / d head [B, 2A] into dhead for loss = mean_b (alpha log pi_b - min_i Q_i(s_b, a_b)),
- * given da [B, A] = d loss / d a (through the min) and gaussian_sample's u, act, z: autograd's
- * chain through the tanh, the log-prob's Gaussian term and tanh correction, the
- * reparameterisation u = mean + exp(log_std) eps and the clamp (no gradient outside it). */
+/* losses.sac_td_target: y = r + gamma discount (min_i Q'_i(s', a') - alpha log pi(a'|s')),
+ * a' ~ pi(.|s'): the target of the soft Q loss (Eq. 5) with the soft value of Eq. 3 from one
+ * sampled a', in place on y [B], which holds min_i Q'_i(s', a') on entry; logp [B] is
+ * log pi(a'|s'). Returns sum_b y (for M_Y). */
+static double sac_td_target(float *y, const float *logp, const float *reward,
+                            const float *discount, float alpha, float gamma, int B) {
+    double ysum = 0.0;
+    for (int r = 0; r < B; r++) {
+        const float soft = y[r] - alpha * logp[r];
+        y[r] = reward[r] + gamma * discount[r] * soft;
+        ysum += y[r];
+    }
+    return ysum;
+}
+
+/* losses.sac_actor_loss: mean_b (alpha log pi(a_b|s_b) - min_i Q_i(s_b, a_b)) (Eq. 7 in the
+ * form of Eq. 9), from logp [B] and qmin [B], returned; its gradient: d/d log pi_b =
+ * alpha / B into *dlogp, d/d min_i Q_i(s_b, a_b) = -1 / B into *dqmin (alpha a constant). */
+static double sac_actor_loss(const float *logp, const float *qmin, int B, float alpha,
+                             float *dlogp, float *dqmin) {
+    double loss = 0.0;
+    for (int r = 0; r < B; r++) loss += alpha * logp[r] - qmin[r];
+    *dlogp = alpha / (float)B;
+    *dqmin = -1.0f / (float)B;
+    return loss / B;
+}
+
+/* losses.sac_temperature_loss: -mean_b log(alpha) (log pi(a_b|s_b) + H_target), Eq. 18's
+ * J(alpha) with the temperature parameterised by its log, from mean_lp = mean_b log pi (a
+ * constant), returned; its gradient w.r.t. log alpha into *grad. */
+static double sac_temperature_loss(float log_alpha, double mean_lp, float target_entropy,
+                                   float *grad) {
+    *grad = (float)-(mean_lp + target_entropy);
+    return -log_alpha * (mean_lp + target_entropy);
+}
+
+/* d loss / d head [B, 2A] into dhead for sac_actor_loss, given k = d loss / d log pi_b (its
+ * *dlogp), da [B, A] = d loss / d a (through the min) and gaussian_sample's u, act, z:
+ * autograd's chain through the tanh, tanh_gaussian_log_prob's Gaussian term and tanh
+ * correction, the reparameterisation u = mean + exp(log_std) eps and the clamp (no gradient
+ * outside it). */
 static void gaussian_backward(const upd_net *n, const float *head, const float *eps,
-                              const work *wk, float alpha, float *dhead) {
+                              const work *wk, float k, float *dhead) {
     const int B = n->batch, A = n->asz[n->layers] / 2;
-    const float k = alpha / (float)B;  /* d loss / d log pi_b */
     for (int r = 0; r < B; r++) {
         const float *mean = head + (int64_t)r * 2 * A, *raw = mean + A;
         float *dmean = dhead + (int64_t)r * 2 * A, *dls = dmean + A;
         for (int j = 0; j < A; j++) {
             const int64_t i = (int64_t)r * A + j;
             const int inside = raw[j] >= n->log_std_min && raw[j] <= n->log_std_max;
-            float ls = raw[j];
-            ls = ls < n->log_std_min ? n->log_std_min : (ls > n->log_std_max ? n->log_std_max : ls);
+            const float ls = clamp_log_std(n, raw[j]);
             const float w = expf(-ls), a = wk->act[i], ui = wk->u[i];
             const float dz = -k * wk->z[i];          /* from -z^2 / 2 */
             const float dd = dz * w;                 /* z = (u - mean) w */
@@ -1240,36 +1389,22 @@ int upd_sac_update(const upd_net *n, const upd_call *c) {
     gaussian_sample(n, layer_out(n->asz, B, wk.tact, L - 1), c->noise, wk.u, wk.act, wk.z,
                     wk.logp);
     concat(n, wk.x_next, c->next_obs, O, wk.act, A, B);
-    for (int e = 0; e < E; e++) {
-        const float *q = critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact);
-        for (int r = 0; r < B; r++) y[r] = (e == 0 || q[r] < y[r]) ? q[r] : y[r];
-    }
-    double ysum = 0.0;
-    for (int r = 0; r < B; r++) {
-        const float soft = y[r] - alpha * wk.logp[r];
-        y[r] = c->reward[r] + c->gamma * c->discount[r] * soft;
-        ysum += y[r];
-    }
-    m[M_Y] = (float)(ysum / B);
+    for (int e = 0; e < E; e++)
+        min_over_critics(y, critic_forward(n, n->ctw, n->ctb, e, wk.x_next, B, wk.cact), B,
+                         e == 0);
+    m[M_Y] = (float)(sac_td_target(y, wk.logp, c->reward, c->discount, alpha, c->gamma, B) / B);
     if (c->td_target)
         for (int r = 0; r < B; r++) c->td_target[r] = y[r];
 
-    /* ---- critic step: sum_i mean_b (Q_i(s, a) - y)^2 */
+    /* ---- critic step: critic_td_loss on the soft target */
     concat(n, wk.x, c->obs, O, c->action, A, B);
     double td = 0.0;
     for (int e = 0; e < E; e++) {
         float *acts = wk.cact + (int64_t)e * 2 * B * ac;
         part = PART_CRITIC_FWD;
         const float *q = critic_forward(n, n->cw, n->cb, e, wk.x, B, acts);
-        double qsum = 0.0, sq = 0.0;
-        for (int r = 0; r < B; r++) {
-            const float diff = q[r] - y[r];
-            dq[r] = 2.0f * diff / (float)B;
-            sq += (double)diff * diff;
-            qsum += q[r];
-        }
-        td += sq / B;
-        if (e < 2) m[M_Q1 + e] = (float)(qsum / B);
+        td += critic_td_loss(q, y, B, dq);
+        if (e < 2) m[M_Q1 + e] = (float)(row_sum(q, B) / B);
         part = PART_CRITIC_BWD;
         critic_backward(n, n->cw, e, wk.x, B, acts, dq, n->cgw, n->cgb, NULL, NULL, 0, 0,
                         wk.g0, wk.g1);
@@ -1279,8 +1414,8 @@ int upd_sac_update(const upd_net *n, const upd_call *c) {
          n->bf16 ? n->c_flat_h : NULL);
 
     if (c->update_actor) {
-        /* ---- actor step: mean_b (alpha log pi(a_b|s_b) - min_i Q_i(s_b, a_b)) (Eq. 7), a_b
-         * = tanh(mean + std eps), at the critics after their step */
+        /* ---- actor step: sac_actor_loss (Eq. 7), a_b = tanh(mean + std eps), at the critics
+         * after their step */
         const float *obs = staged(n, wk.obs, c->obs, (int64_t)B * O);
         part = PART_POLICY;
         actor_forward(n, n->aw, n->ab, obs, wk.aact);
@@ -1295,17 +1430,16 @@ int upd_sac_update(const upd_net *n, const upd_call *c) {
             for (int r = 0; r < B; r++)
                 if (e == 0 || q[r] < y[r]) y[r] = q[r], wk.argmin[r] = e;  /* y: min_i Q_i */
         }
-        double loss = 0.0;
-        for (int r = 0; r < B; r++) loss += alpha * wk.logp[r] - y[r];
-        m[M_ACTOR] = (float)(loss / B);
-        /* d loss / d a: -1/B through the member that gave each state's min */
+        float dlogp, dqmin;
+        m[M_ACTOR] = (float)sac_actor_loss(wk.logp, y, B, alpha, &dlogp, &dqmin);
+        /* d loss / d a: dqmin through the member that gave each state's min */
         part = PART_Q1_BWD;
         float *dx = wk.x_next;  /* d loss / d (s, a) [B, I] */
         for (int64_t i = 0; i < (int64_t)B * A; i++) wk.da[i] = 0.0f;
         for (int e = 0; e < E; e++) {
             int used = 0;
             for (int r = 0; r < B; r++) {
-                dq[r] = wk.argmin[r] == e ? -1.0f / (float)B : 0.0f;
+                dq[r] = wk.argmin[r] == e ? dqmin : 0.0f;
                 used |= wk.argmin[r] == e;
             }
             if (!used) continue;
@@ -1314,16 +1448,17 @@ int upd_sac_update(const upd_net *n, const upd_call *c) {
             for (int r = 0; r < B; r++)
                 for (int j = 0; j < A; j++) wk.da[r * A + j] += dx[(int64_t)r * I + O + j];
         }
-        gaussian_backward(n, head, c->actor_noise, &wk, alpha, wk.dpi);
+        gaussian_backward(n, head, c->actor_noise, &wk, dlogp, wk.dpi);
         part = PART_ACTOR_BWD;
         actor_backward(n, obs, wk.aact, wk.dpi, wk.g0, wk.g1);
         adam(n->a_flat, n->ag_flat, n->a_m, n->a_v, n->a_n, c, c->a_step, c->a_bias2_sqrt,
              n->bf16 ? n->a_flat_h : NULL);
 
-        /* ---- temperature step: J = -mean_b log(alpha) (log pi_b + H_target) (Eq. 18) */
+        /* ---- temperature step: sac_temperature_loss (Eq. 18) */
         const double mean_lp = lpsum / B;
-        const float grad = (float)-(mean_lp + c->target_entropy);
-        m[M_TEMPERATURE] = (float)(-log_alpha * (mean_lp + c->target_entropy));
+        float grad;
+        m[M_TEMPERATURE] = (float)sac_temperature_loss(log_alpha, mean_lp, c->target_entropy,
+                                                       &grad);
         m[M_ENTROPY] = (float)-mean_lp;
         adam(c->log_alpha, &grad, c->alpha_m, c->alpha_v, 1, c, c->t_step, c->t_bias2_sqrt,
              NULL);
