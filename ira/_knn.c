@@ -46,11 +46,53 @@
 
 enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
 
-/* Instruction sets: every 16-wide loop has three forms, AVX-512 (one register), AVX2 (two
- * 8-float halves, for CPUs without AVX-512) and plain C, chosen by what -march=native
- * defines. They run the same IEEE operations lane by lane, in the same order, so all three
- * return the same bits (tests/test_retrieval.py builds each one and compares). */
-#if !defined(__AVX512F__) && defined(__AVX2__)
+/* The float loops' vector: every 16-lane float loop below (the box bounds kb_gap16, the
+ * box engine's block distances and superblock scans, the bitmap engine's dense checks and
+ * sample bounds) is written once, on v16 and the operations below. What -march=native
+ * defines (or the arch flags of retrieval.load_native) picks the width that implements it,
+ * as the bitmaps' blk_t is picked: one AVX-512 register, two AVX2 8-float halves (for CPUs
+ * without AVX-512), or plain C (16 floats, lane by lane). Each operation is the same IEEE
+ * operation per lane in every width (max/min as the x86 instructions define them: a > b ?
+ * a : b, a < b ? a : b), and a loop's lanes accumulate over the dimensions in the same
+ * order, so all three return the same bits (tests/test_retrieval.py builds each one and
+ * compares; bench/archive/retrieval/knn_widths_bitcheck.py compares each with its form
+ * before this layer, when each loop was written out three times). v16_reduce_min and
+ * v16_mask_min only take minima, which are exact in any order. */
+#if defined(__AVX512F__)
+typedef __m512 v16;
+static inline v16 v16_set1(float x) { return _mm512_set1_ps(x); }
+static inline v16 v16_load(const float *p) { return _mm512_loadu_ps(p); }
+static inline void v16_store(float *p, v16 a) { _mm512_storeu_ps(p, a); }
+static inline v16 v16_add(v16 a, v16 b) { return _mm512_add_ps(a, b); }
+static inline v16 v16_sub(v16 a, v16 b) { return _mm512_sub_ps(a, b); }
+static inline v16 v16_mul(v16 a, v16 b) { return _mm512_mul_ps(a, b); }
+static inline v16 v16_max(v16 a, v16 b) { return _mm512_max_ps(a, b); }
+static inline v16 v16_min(v16 a, v16 b) { return _mm512_min_ps(a, b); }
+static inline v16 v16_abs(v16 a) {
+    return _mm512_and_ps(a, _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff)));
+}
+/* 16-bit masks, bit u for lane u (__mmask16) */
+static inline unsigned v16_lt(v16 a, v16 b) { return _mm512_cmp_ps_mask(a, b, _CMP_LT_OQ); }
+static inline unsigned v16_le(v16 a, v16 b) { return _mm512_cmp_ps_mask(a, b, _CMP_LE_OQ); }
+static inline unsigned v16_ge(v16 a, v16 b) { return _mm512_cmp_ps_mask(a, b, _CMP_GE_OQ); }
+static inline unsigned v16_eq(v16 a, v16 b) { return _mm512_cmp_ps_mask(a, b, _CMP_EQ_OQ); }
+/* lanes of mask m: min(a, b); the others: a */
+static inline v16 v16_mask_min(v16 a, unsigned m, v16 b) {
+    return _mm512_mask_min_ps(a, (__mmask16)m, a, b);
+}
+static inline float v16_reduce_min(v16 a) { return _mm512_reduce_min_ps(a); }
+/* the mask of the lanes u with p[u] != 0 */
+static inline unsigned v16_nonzero_u32(const uint32_t *p) {
+    const __m512i v = _mm512_loadu_si512((const void *)p);
+    return _mm512_test_epi32_mask(v, v);
+}
+/* base + u for each lane u of mask m, in increasing u, into dst; returns how many */
+static inline int v16_compress_index(int32_t *dst, unsigned m, int32_t base) {
+    const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    _mm512_mask_compressstoreu_epi32(dst, (__mmask16)m, _mm512_add_epi32(iota, _mm512_set1_epi32(base)));
+    return __builtin_popcount(m);
+}
+#elif defined(__AVX2__)
 typedef struct { __m256 h[2]; } v16;
 #define V16_OP(name, op)                                                                   \
     static inline v16 name(v16 a, v16 b) {                                                 \
@@ -62,7 +104,6 @@ V16_OP(v16_sub, _mm256_sub_ps)
 V16_OP(v16_mul, _mm256_mul_ps)
 V16_OP(v16_max, _mm256_max_ps) /* (a, b): b where either is NaN, as _mm512_max_ps */
 V16_OP(v16_min, _mm256_min_ps)
-/* 16-bit masks, bit u for lane u, like AVX-512's __mmask16 */
 #define V16_CMP(name, pred)                                                                \
     static inline unsigned name(v16 a, v16 b) {                                            \
         return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(a.h[0], b.h[0], pred)) |          \
@@ -88,6 +129,88 @@ static inline v16 v16_abs(v16 a) {
     const __m256 m = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
     v16 r = {{_mm256_and_ps(a.h[0], m), _mm256_and_ps(a.h[1], m)}};
     return r;
+}
+/* 8 bits of a mask as 8 lanes of all ones / zeros */
+static inline __m256 v16_lanes8(unsigned m) {
+    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    return _mm256_castsi256_ps(
+        _mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32((int)(m & 0xffu)), bit), bit));
+}
+static inline v16 v16_mask_min(v16 a, unsigned m, v16 b) {
+    v16 r = {{_mm256_blendv_ps(a.h[0], _mm256_min_ps(a.h[0], b.h[0]), v16_lanes8(m)),
+              _mm256_blendv_ps(a.h[1], _mm256_min_ps(a.h[1], b.h[1]), v16_lanes8(m >> 8))}};
+    return r;
+}
+static inline float v16_reduce_min(v16 a) {
+    float f[16], m = INFINITY;
+    v16_store(f, a);
+    for (int u = 0; u < 16; u++) m = f[u] < m ? f[u] : m;
+    return m;
+}
+static inline unsigned v16_nonzero_u32(const uint32_t *p) {
+    const __m256i zero = _mm256_setzero_si256();
+    unsigned dead = (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                        _mm256_loadu_si256((const __m256i *)p), zero))) |
+                    (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                        _mm256_loadu_si256((const __m256i *)(p + 8)), zero))) << 8;
+    return ~dead & 0xffffu;
+}
+#else
+/* GCC's generic vectors (the kernel is built by gcc, -std=gnu11): 16 floats that gcc splits
+ * into whatever the target has (SSE2's 4-float registers on any x86-64), lane by lane the
+ * same IEEE operations as plain float code. max and min select one operand's bits, as the
+ * x86 instructions do: a > b ? a : b, a < b ? a : b (so b where either is NaN). */
+typedef float v16 __attribute__((vector_size(64)));
+typedef int32_t v16i __attribute__((vector_size(64)));
+static inline v16 v16_set1(float x) {
+    const v16 r = {x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x};
+    return r;
+}
+static inline v16 v16_load(const float *p) {
+    v16 r;
+    memcpy(&r, p, sizeof r);
+    return r;
+}
+static inline void v16_store(float *p, v16 a) { memcpy(p, &a, sizeof a); }
+static inline v16 v16_add(v16 a, v16 b) { return a + b; }
+static inline v16 v16_sub(v16 a, v16 b) { return a - b; }
+static inline v16 v16_mul(v16 a, v16 b) { return a * b; }
+static inline v16 v16_select(v16i m, v16 a, v16 b) { /* a where m, else b */
+    return (v16)((m & (v16i)a) | (~m & (v16i)b));
+}
+static inline v16 v16_max(v16 a, v16 b) { return v16_select(a > b, a, b); }
+static inline v16 v16_min(v16 a, v16 b) { return v16_select(a < b, a, b); }
+static inline v16 v16_abs(v16 a) { return (v16)((v16i)a & 0x7fffffff); }
+static inline unsigned v16_bits(v16i m) { /* lanes of all ones -> bit u */
+    unsigned r = 0;
+    for (int u = 0; u < 16; u++) r |= (unsigned)(m[u] & 1) << u;
+    return r;
+}
+static inline unsigned v16_lt(v16 a, v16 b) { return v16_bits(a < b); }
+static inline unsigned v16_le(v16 a, v16 b) { return v16_bits(a <= b); }
+static inline unsigned v16_ge(v16 a, v16 b) { return v16_bits(a >= b); }
+static inline unsigned v16_eq(v16 a, v16 b) { return v16_bits(a == b); }
+static inline v16 v16_mask_min(v16 a, unsigned m, v16 b) {
+    v16i lanes;
+    for (int u = 0; u < 16; u++) lanes[u] = -(int32_t)(m >> u & 1u);
+    return v16_select(lanes, v16_min(a, b), a);
+}
+static inline float v16_reduce_min(v16 a) {
+    float m = INFINITY;
+    for (int u = 0; u < 16; u++) m = a[u] < m ? a[u] : m;
+    return m;
+}
+static inline unsigned v16_nonzero_u32(const uint32_t *p) {
+    unsigned m = 0;
+    for (int u = 0; u < 16; u++) m |= (unsigned)(p[u] != 0) << u;
+    return m;
+}
+#endif
+#if !defined(__AVX512F__)
+static inline int v16_compress_index(int32_t *dst, unsigned m, int32_t base) {
+    int n = 0;
+    for (; m; m &= m - 1) dst[n++] = base + __builtin_ctz(m);
+    return n;
 }
 #endif
 
@@ -702,17 +825,6 @@ static inline int refresh_terms(const search_ctx *x, qstate *st, int64_t *stats)
  * early once all 16 are known to be >= bound. */
 static inline int dense_group(const float *q, const float *col, int d, int metric, float bound,
                               float *acc) {
-#if defined(__AVX512F__)
-    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
-    const __m512 vb = _mm512_set1_ps(bound);
-    __m512 a = _mm512_setzero_ps();
-    for (int j = 0; j < d; j++) {
-        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(col + (size_t)j * CHUNK));
-        a = _mm512_add_ps(a, metric == METRIC_L1 ? _mm512_and_ps(e, absmask) : _mm512_mul_ps(e, e));
-        if ((j & 3) == 3 && !_mm512_cmp_ps_mask(a, vb, _CMP_LT_OQ)) return 0;
-    }
-    _mm512_storeu_ps(acc, a);
-#elif defined(__AVX2__)
     const v16 vb = v16_set1(bound);
     v16 a = v16_set1(0.0f);
     for (int j = 0; j < d; j++) {
@@ -721,26 +833,6 @@ static inline int dense_group(const float *q, const float *col, int d, int metri
         if ((j & 3) == 3 && !v16_lt(a, vb)) return 0;
     }
     v16_store(acc, a);
-#else
-    for (int u = 0; u < 16; u++) acc[u] = 0.0f;
-    for (int j = 0; j < d; j++) {
-        const float *c = col + (size_t)j * CHUNK;
-        for (int u = 0; u < 16; u++) {
-            float e = q[j] - c[u];
-            if (metric == METRIC_L1) {
-                acc[u] = acc[u] + fabsf(e);
-            } else {
-                float e2 = e * e;
-                acc[u] = acc[u] + e2;
-            }
-        }
-        if ((j & 3) == 3) {
-            int below = 0;
-            for (int u = 0; u < 16; u++) below |= acc[u] < bound;
-            if (!below) return 0;
-        }
-    }
-#endif
     return 1;
 }
 
@@ -811,23 +903,7 @@ static void check_chunk(const search_ctx *x, int64_t c, qstate *st, survivors *s
  * >= thr. */
 static inline unsigned sample_group(const float *q, const float *col, int64_t m, int d,
                                     int metric, float thr, float *acc) {
-    float lim = thr;
-    unsigned mask = 0;
-#if defined(__AVX512F__)
-    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
-    const __m512 vlim = _mm512_set1_ps(lim);
-    __m512 a = _mm512_setzero_ps();
-    for (int j = 0; j < d; j++) {
-        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(col + (size_t)j * m));
-        if (metric == METRIC_LINF) a = _mm512_max_ps(a, _mm512_and_ps(e, absmask));
-        else if (metric == METRIC_L1) a = _mm512_add_ps(a, _mm512_and_ps(e, absmask));
-        else a = _mm512_add_ps(a, _mm512_mul_ps(e, e));
-        if ((j & 3) == 3 && !_mm512_cmp_ps_mask(a, vlim, _CMP_LT_OQ)) return 0;
-    }
-    _mm512_storeu_ps(acc, a);
-    mask = _mm512_cmp_ps_mask(a, _mm512_set1_ps(thr), _CMP_LT_OQ);
-#elif defined(__AVX2__)
-    const v16 vlim = v16_set1(lim);
+    const v16 vlim = v16_set1(thr);
     v16 a = v16_set1(0.0f);
     for (int j = 0; j < d; j++) {
         v16 e = v16_sub(v16_set1(q[j]), v16_load(col + (size_t)j * m));
@@ -837,32 +913,7 @@ static inline unsigned sample_group(const float *q, const float *col, int64_t m,
         if ((j & 3) == 3 && !v16_lt(a, vlim)) return 0;
     }
     v16_store(acc, a);
-    mask = v16_lt(a, v16_set1(thr));
-#else
-    for (int u = 0; u < SAMPLE_GROUP; u++) acc[u] = 0.0f;
-    for (int j = 0; j < d; j++) {
-        const float *c = col + (size_t)j * m;
-        for (int u = 0; u < SAMPLE_GROUP; u++) {
-            float e = q[j] - c[u];
-            if (metric == METRIC_LINF) {
-                e = fabsf(e);
-                acc[u] = e > acc[u] ? e : acc[u];
-            } else if (metric == METRIC_L1) {
-                acc[u] = acc[u] + fabsf(e);
-            } else {
-                float e2 = e * e;
-                acc[u] = acc[u] + e2;
-            }
-        }
-        if ((j & 3) == 3) {
-            int below = 0;
-            for (int u = 0; u < SAMPLE_GROUP; u++) below |= acc[u] < lim;
-            if (!below) return 0;
-        }
-    }
-    for (int u = 0; u < SAMPLE_GROUP; u++) mask |= (unsigned)(acc[u] < thr) << u;
-#endif
-    return mask;
+    return v16_lt(a, vlim);
 }
 
 /* Upper bound on the k-th neighbour distance of q: the k-th smallest distance to the
@@ -1255,23 +1306,8 @@ static inline void kb_push(kb_top *t, float dist, int64_t slot) {
     hd[p] = dist, hs[p] = slot;
 }
 
-#if defined(__AVX512F__)
-/* Lower bounds of the distance from q to 16 boxes (lo/hi: dimension j at j * stride). */
-static inline __m512 kb_gap16(const float *q, const float *lo, const float *hi, size_t stride,
-                              int d, int metric) {
-    __m512 a = _mm512_setzero_ps(), z = _mm512_setzero_ps();
-    for (int j = 0; j < d; j++) {
-        __m512 vq = _mm512_set1_ps(q[j]);
-        __m512 g = _mm512_max_ps(_mm512_sub_ps(_mm512_loadu_ps(lo + j * stride), vq),
-                                 _mm512_sub_ps(vq, _mm512_loadu_ps(hi + j * stride)));
-        g = _mm512_max_ps(g, z);
-        if (metric == METRIC_LINF) a = _mm512_max_ps(a, g);
-        else if (metric == METRIC_L1) a = _mm512_add_ps(a, g);
-        else a = _mm512_add_ps(a, _mm512_mul_ps(g, g));
-    }
-    return a;
-}
-#elif defined(__AVX2__)
+/* Lower bounds of the distance from q to 16 boxes (lo/hi: dimension j at j * stride): the
+ * distance's float operations with the gap max(lo_j - q_j, q_j - hi_j, 0) for |q_j - a_j|. */
 static inline v16 kb_gap16(const float *q, const float *lo, const float *hi, size_t stride,
                            int d, int metric) {
     v16 a = v16_set1(0.0f), z = v16_set1(0.0f);
@@ -1285,22 +1321,6 @@ static inline v16 kb_gap16(const float *q, const float *lo, const float *hi, siz
     }
     return a;
 }
-#endif
-
-/* Scalar bound for one box (the same operations). */
-static inline float kb_gap1(const float *q, const float *lo, const float *hi, size_t stride,
-                            int d, int metric) {
-    float a = 0.0f;
-    for (int j = 0; j < d; j++) {
-        float g1 = lo[j * stride] - q[j], g2 = q[j] - hi[j * stride];
-        float g = g1 > g2 ? g1 : g2;
-        g = g > 0.0f ? g : 0.0f;
-        if (metric == METRIC_LINF) a = g > a ? g : a;
-        else if (metric == METRIC_L1) a = a + g;
-        else { float g2s = g * g; a = a + g2s; }
-    }
-    return a;
-}
 
 /* Exact distances of block blk's live lanes; the ones that beat the k-th enter the list. */
 static inline void kb_block(const kbox *b, int64_t blk, const float *q, int metric, kb_top *t,
@@ -1309,18 +1329,6 @@ static inline void kb_block(const kbox *b, int64_t blk, const float *q, int metr
     const float *p = b->pts + (size_t)blk * d * BL;
     uint32_t live = b->valid[blk];
     float dist[BL];
-#if defined(__AVX512F__)
-    const __m512 absmask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fffffff));
-    __m512 a = _mm512_setzero_ps();
-    for (int j = 0; j < d; j++) {
-        __m512 e = _mm512_sub_ps(_mm512_set1_ps(q[j]), _mm512_loadu_ps(p + j * BL));
-        if (metric == METRIC_LINF) a = _mm512_max_ps(a, _mm512_and_ps(e, absmask));
-        else if (metric == METRIC_L1) a = _mm512_add_ps(a, _mm512_and_ps(e, absmask));
-        else a = _mm512_add_ps(a, _mm512_mul_ps(e, e));
-    }
-    live &= _mm512_cmp_ps_mask(a, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ);
-    _mm512_storeu_ps(dist, a);
-#elif defined(__AVX2__)
     v16 a = v16_set1(0.0f);
     for (int j = 0; j < d; j++) {
         v16 e = v16_sub(v16_set1(q[j]), v16_load(p + j * BL));
@@ -1330,20 +1338,6 @@ static inline void kb_block(const kbox *b, int64_t blk, const float *q, int metr
     }
     live &= v16_le(a, v16_set1(kb_kth(t)));
     v16_store(dist, a);
-#else
-    for (int u = 0; u < BL; u++) {
-        float s = 0.0f;
-        for (int j = 0; j < d; j++) {
-            float e = q[j] - p[j * BL + u];
-            if (metric == METRIC_LINF) { e = fabsf(e); s = e > s ? e : s; }
-            else if (metric == METRIC_L1) s = s + fabsf(e);
-            else { float e2 = e * e; s = s + e2; }
-        }
-        dist[u] = s;
-    }
-    float kth = kb_kth(t);
-    for (int u = 0; u < BL; u++) if (!(dist[u] <= kth)) live &= ~(1u << u);
-#endif
     stats[ST_CANDIDATES] += BL;
     for (; live; live &= live - 1) {
         int u = __builtin_ctz(live);
@@ -1365,29 +1359,10 @@ static inline void kb_super(const kbox *b, int64_t s, const float *q, int metric
     const uint32_t *valid = b->valid + s * SB;
     const int64_t *bmin = b->bmin + s * SB;
     float lb[SB];
-    uint32_t cand = 0; /* blocks with live points and a bound <= the k-th */
-#if defined(__AVX512F__)
-    __m512 v = kb_gap16(q, lo, hi, SB, d, metric);
-    __m512i live = _mm512_loadu_si512((const void *)valid);
-    cand = _mm512_cmp_ps_mask(v, _mm512_set1_ps(kb_kth(t)), _CMP_LE_OQ) &
-           _mm512_test_epi32_mask(live, live);
-    _mm512_storeu_ps(lb, v);
-#elif defined(__AVX2__)
-    v16 v = kb_gap16(q, lo, hi, SB, d, metric);
-    const __m256i zero = _mm256_setzero_si256();
-    unsigned dead = (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
-                        _mm256_loadu_si256((const __m256i *)valid), zero))) |
-                    (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
-                        _mm256_loadu_si256((const __m256i *)(valid + 8)), zero))) << 8;
-    cand = v16_le(v, v16_set1(kb_kth(t))) & ~dead;
+    const v16 v = kb_gap16(q, lo, hi, SB, d, metric);
+    /* blocks with live points and a bound <= the k-th */
+    uint32_t cand = v16_le(v, v16_set1(kb_kth(t))) & v16_nonzero_u32(valid);
     v16_store(lb, v);
-#else
-    float kth = kb_kth(t);
-    for (int u = 0; u < SB; u++) {
-        lb[u] = kb_gap1(q, lo + u, hi + u, SB, d, metric);
-        cand |= (uint32_t)(valid[u] != 0 && lb[u] <= kth) << u;
-    }
-#endif
     stats[ST_CHUNKS]++;
     int idx[SB], n = 0;
     for (; cand; cand &= cand - 1) {
@@ -1430,77 +1405,34 @@ static void kb_task(void *arg, int64_t task) {
     for (int64_t qi = q0; qi < q1; qi++) {
         const float *q = x->Q + qi * d;
         kb_top t = {x->out_d + qi * x->k, x->out_s + qi * x->k, 0, x->k};
-        for (int64_t s = 0; s < nvec; s += 16) {
-#if defined(__AVX512F__)
-            _mm512_storeu_ps(lb + s, kb_gap16(q, b->slo + s, b->shi + s, (size_t)b->nsup_max, d,
-                                              x->metric));
-#elif defined(__AVX2__)
+        for (int64_t s = 0; s < nvec; s += 16)
             v16_store(lb + s, kb_gap16(q, b->slo + s, b->shi + s, (size_t)b->nsup_max, d,
                                        x->metric));
-#else
-            for (int u = 0; u < 16; u++)
-                lb[s + u] = kb_gap1(q, b->slo + s + u, b->shi + s + u, (size_t)b->nsup_max, d,
-                                    x->metric);
-#endif
-        }
         /* the nearest superblock first (a first k-th), then the others whose bound does
          * not exceed it, roughly nearest first (below) */
         int64_t best = 0, nc = 0;
-#if defined(__AVX512F__)
-        __m512 vm = _mm512_set1_ps(INFINITY);
-        for (int64_t s = 0; s < nvec; s += 16) vm = _mm512_min_ps(vm, _mm512_loadu_ps(lb + s));
-        float m = _mm512_reduce_min_ps(vm);
-        for (int64_t s = 0; s < nvec; s += 16) {
-            __mmask16 hit = _mm512_cmp_ps_mask(_mm512_loadu_ps(lb + s), _mm512_set1_ps(m), _CMP_EQ_OQ);
-            if (hit) { best = s + __builtin_ctz(hit); break; }
-        }
-#elif defined(__AVX2__)
         v16 vm = v16_set1(INFINITY);
         for (int64_t s = 0; s < nvec; s += 16) vm = v16_min(vm, v16_load(lb + s));
-        float mv[16], m = INFINITY;
-        v16_store(mv, vm);
-        for (int u = 0; u < 16; u++) m = mv[u] < m ? mv[u] : m;
-        for (int64_t s = 0; s < nvec; s += 16) {
+        const float m = v16_reduce_min(vm);
+        for (int64_t s = 0; s < nvec; s += 16) { /* the first superblock at the minimum */
             unsigned hit = v16_eq(v16_load(lb + s), v16_set1(m));
             if (hit) { best = s + __builtin_ctz(hit); break; }
         }
-#else
-        for (int64_t s = 1; s < nsup; s++) best = lb[s] < lb[best] ? s : best;
-#endif
         kb_super(b, best, q, x->metric, &t, stats);
         lb[best] = -1.0f; /* done (bounds are never negative) */
-        float lim = kb_kth(&t), lbmin = INFINITY;
-#if defined(__AVX512F__)
-        const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-        __m512 vmin = _mm512_set1_ps(INFINITY);
-        for (int64_t s = 0; s < nvec; s += 16) { /* padding boxes are empty: bound inf */
-            __m512 v = _mm512_loadu_ps(lb + s);
-            __mmask16 keep = _mm512_cmp_ps_mask(v, _mm512_setzero_ps(), _CMP_GE_OQ) &
-                             _mm512_cmp_ps_mask(v, _mm512_set1_ps(lim), _CMP_LE_OQ);
-            _mm512_mask_compressstoreu_epi32(next + nc, keep,
-                                             _mm512_add_epi32(iota, _mm512_set1_epi32((int)s)));
-            nc += __builtin_popcount(keep);
-            vmin = _mm512_mask_min_ps(vmin, keep, vmin, v);
-        }
-        lbmin = _mm512_reduce_min_ps(vmin);
-#elif defined(__AVX2__)
-        for (int64_t s = 0; s < nvec; s += 16) { /* padding boxes are empty: bound inf */
+        const float lim = kb_kth(&t);
+        /* Padding boxes (past nsup) are empty: bound inf, kept only while lim is inf, i.e.
+         * fewer than k were found; they then come last in `order` (no bins below, lim being
+         * inf), after every real superblock, so they are reached only if the whole index
+         * holds fewer than k points, and then hold none either. */
+        v16 vmin = v16_set1(INFINITY);
+        for (int64_t s = 0; s < nvec; s += 16) {
             v16 v = v16_load(lb + s);
             unsigned keep = v16_ge(v, v16_set1(0.0f)) & v16_le(v, v16_set1(lim));
-            for (; keep; keep &= keep - 1) {
-                int32_t u = (int32_t)s + __builtin_ctz(keep);
-                next[nc++] = u;
-                lbmin = lb[u] < lbmin ? lb[u] : lbmin;
-            }
+            nc += v16_compress_index(next + nc, keep, (int32_t)s);
+            vmin = v16_mask_min(vmin, keep, v);
         }
-#else
-        for (int64_t s = 0; s < nsup; s++) {
-            float v = lb[s];
-            int keep = v >= 0.0f && v <= lim;
-            next[nc] = (int32_t)s, nc += keep; /* branch-free */
-            lbmin = keep && v < lbmin ? v : lbmin;
-        }
-#endif
+        const float lbmin = v16_reduce_min(vmin);
         /* visit them by bound, roughly: a counting sort into KB_BUCKETS bins of the bound
          * (the k-th shrinks fastest that way) */
         if (nc > KB_SPLIT && lim < INFINITY && lim > lbmin) {
