@@ -1,12 +1,14 @@
 """The losses, as pure functions of tensors.
 
-Equation numbers refer to `shared/paper/ira_paper.tex` (IRA); TD3 and DDPG follow
-Fujimoto et al. (2018); SAC's to Haarnoja et al., "Soft Actor-Critic Algorithms and
-Applications" (arXiv:1812.05905); PPO's to Schulman et al., "Proximal Policy Optimization
-Algorithms" (arXiv:1707.06347); the dynamics model's to MBPO (Janner et al. 2019, "When to
-Trust Your Model", arXiv:1906.08253), which takes its probabilistic ensemble from PETS (Chua
-et al. 2018, arXiv:1805.12114). Shapes: B batch, E critics (or ensemble members), A action
-dims, H feature width, K neighbours, T rollout steps, D the model's output dims.
+Equation numbers refer to the IRA paper (Gao et al., "Improving Policy Exploitation in
+Online Reinforcement Learning with Instant Retrospect Action"; WORKSPACE.md's "Deviations,
+and why" says where the code departs from it); TD3 and DDPG follow Fujimoto et al. (2018);
+SAC's to Haarnoja et al., "Soft Actor-Critic Algorithms and Applications" (arXiv:1812.05905);
+PPO's to Schulman et al., "Proximal Policy Optimization Algorithms" (arXiv:1707.06347); the
+dynamics model's to MBPO (Janner et al. 2019, "When to Trust Your Model", arXiv:1906.08253),
+which takes its probabilistic ensemble from PETS (Chua et al. 2018, arXiv:1805.12114). Shapes:
+B batch, E critics (or ensemble members), A action dims, H feature width, K neighbours,
+T rollout steps, D the model's output dims.
 """
 
 from __future__ import annotations
