@@ -15,15 +15,24 @@ overwrites (dark entries), a tail superblock far from the rest that is visited f
 fewer than k points (the k-th still infinite), ties (grid, corners, saturated data), k from
 1 to 64, queries outside the data; the bitmap engine with its sample bound, the dense
 (16 at a time) l1/l2 checks, re-filtering, knn_update's re-encoding and the test hook that
-forces the unpruned fallback. Prints one line per (form, case) and exits 1 if any differs.
+forces the unpruned fallback. Prints one line per (form, case) and exits 1 if any differs
+(--forms "plain C,AVX2" runs only those).
+
+A form this CPU cannot run (AVX-512 on an AVX2-only AMD EPYC) is compiled from both trees
+with its flags and the kernel's (ira/native.py's BASE_FLAGS), and each function's vector
+instructions (objdump mnemonics v*, k*) are counted: printed are the functions whose counts
+differ. That is evidence, not proof (it does not see the instructions' order or operands);
+run this script on an AVX-512 CPU for the proof.
 """
 
 import argparse
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
+from collections import Counter
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(
     os.path.abspath(__file__)))))
@@ -94,6 +103,8 @@ def run_case(engine, kind, d, metric, capacity, n0, n1, k, flags, seed):
 flags_here = cpu_flags()
 forms = {"this CPU's build (-march=native)": None}
 forms.update({name: f for name, (f, need) in retrieval.ISA_FORMS.items() if need <= flags_here})
+if sys.argv[3]:
+    forms = {n: f for n, f in forms.items() if n in sys.argv[3].split(",")}
 out = {}
 load = retrieval.load_native
 for name, arch in forms.items():
@@ -105,9 +116,47 @@ torch.save(out, sys.argv[2])
 """
 
 
-def run(tree: str, out: str) -> None:
-    subprocess.run([sys.executable, "-c", SNIPPET, tree, out], cwd=tree, check=True,
+def run(tree: str, out: str, forms: str) -> None:
+    subprocess.run([sys.executable, "-c", SNIPPET, tree, out, forms], cwd=tree, check=True,
                    env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def vector_instructions(source: str, flags: list[str], tmp: str) -> dict[str, Counter]:
+    """Per function of `source` built with the kernel's flags and `flags`: how often each
+    vector instruction (mnemonics v*, k*: the float and mask operations) occurs."""
+    from ira.native import BASE_FLAGS
+    obj = os.path.join(tmp, "form.o")
+    subprocess.run(["gcc", *BASE_FLAGS, *flags, "-fPIC", "-c", source, "-o", obj], check=True)
+    text = subprocess.run(["objdump", "-d", "--no-show-raw-insn", obj], check=True,
+                          capture_output=True, text=True).stdout
+    out: dict[str, Counter] = {}
+    cur = None
+    for line in text.splitlines():
+        m = re.match(r"^[0-9a-f]+ <(\S+)>:", line)
+        if m:
+            cur = out.setdefault(m.group(1), Counter())
+            continue
+        m = re.match(r"^\s*[0-9a-f]+:\s+([a-z][a-z0-9]*)", line)
+        if m and cur is not None and m.group(1)[0] in "vk":
+            cur[m.group(1)] += 1
+    return out
+
+
+def compare_compiled(name: str, flags: list[str], base: str, tmp: str) -> None:
+    """A form this CPU cannot run: compiles both trees' kernel with its flags and prints,
+    per function, where the counts of vector instructions differ."""
+    a = vector_instructions(os.path.join(base, "ira", "_knn.c"), flags, tmp)
+    b = vector_instructions(os.path.join(ROOT, "ira", "_knn.c"), flags, tmp)
+    print(f"{name} ({' '.join(flags)}): not runnable on this CPU; compiled both trees, "
+          f"{len(b)} functions here, {len(a)} at the base")
+    for f in sorted(set(a) | set(b)):
+        ca, cb = a.get(f, Counter()), b.get(f, Counter())
+        if ca != cb:
+            diff = ", ".join(f"{k} {ca[k]}->{cb[k]}" for k in sorted(set(ca) | set(cb))
+                             if ca[k] != cb[k])
+            print(f"  {f}: vector instructions differ: {diff}")
+    same = [f for f in sorted(set(a) & set(b)) if a[f] == b[f]]
+    print(f"  {len(same)} functions with the same vector instructions, as many of each")
 
 
 def cpu_model() -> str:
@@ -124,6 +173,8 @@ def cpu_model() -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--base", required=True, help="the commit to compare with")
+    p.add_argument("--forms", default="", help="comma-separated form names to run (default: "
+                   "all this CPU can run)")
     args = p.parse_args()
     import torch
 
@@ -140,10 +191,15 @@ def main() -> None:
         os.makedirs(base)
         subprocess.run(f"git archive {args.base} | tar -x -C {base}", shell=True, check=True,
                        cwd=ROOT)
-        run(base, os.path.join(tmp, "base.pt"))
-        run(ROOT, os.path.join(tmp, "this.pt"))
+        run(base, os.path.join(tmp, "base.pt"), args.forms)
+        run(ROOT, os.path.join(tmp, "this.pt"), args.forms)
         a = torch.load(os.path.join(tmp, "base.pt"))
         b = torch.load(os.path.join(tmp, "this.pt"))
+        sys.path.insert(0, ROOT)
+        from ira.retrieval import ISA_FORMS
+        for name, (f, need) in ISA_FORMS.items():
+            if not need <= set(flags):
+                compare_compiled(name, list(f), base, tmp)
     same = set(a) == set(b)
     for key in a:
         (da, sa, wa), (db, sb, wb) = a[key], b[key]
