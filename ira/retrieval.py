@@ -171,8 +171,9 @@ _BRUTE_CHUNK_ELEMS_CUDA = 1 << 24  # on a GPU: fewer, larger launches
 _BOX_MAX_DIM = 12  # engine="auto": boxes up to this many action dimensions, bitmaps above
 _BOX_TAIL = 4096  # the box engine's tail: inserts between two snapshots, at most
 _BOX_SUPER = 256  # points per superblock (SP in _knn.c)
-# _knn.c's three forms of its 16-wide loops: form -> (the `arch` flags of load_native that
-# build it alone, the /proc/cpuinfo flags it needs to run); for tests and benchmarks
+# _knn.c's three widths of its 16-lane vector type v16 (and bitmap block blk_t): form ->
+# (the `arch` flags of load_native that build it alone, the /proc/cpuinfo flags it needs to
+# run); for tests and benchmarks
 ISA_FORMS: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
     "plain C": ((), frozenset()),
     "AVX2": (("-mavx2",), frozenset({"avx2"})),
