@@ -51,13 +51,14 @@ enum { METRIC_LINF = 0, METRIC_L1 = 1, METRIC_L2 = 2 };
  * sample bounds) is written once, on v16 and the operations below. What -march=native
  * defines (or the arch flags of retrieval.load_native) picks the width that implements it,
  * as the bitmaps' blk_t is picked: one AVX-512 register, two AVX2 8-float halves (for CPUs
- * without AVX-512), or plain C (16 floats, lane by lane). Each operation is the same IEEE
- * operation per lane in every width (max/min as the x86 instructions define them: a > b ?
- * a : b, a < b ? a : b), and a loop's lanes accumulate over the dimensions in the same
- * order, so all three return the same bits (tests/test_retrieval.py builds each one and
- * compares; bench/archive/retrieval/knn_widths_bitcheck.py compares each with its form
+ * without AVX-512), or plain C (gcc's generic 16-float vectors). Each operation is the same
+ * IEEE operation per lane in every width (max/min as the x86 instructions define them:
+ * a > b ? a : b, a < b ? a : b), and a loop's lanes accumulate over the dimensions in the
+ * same order, so all three return the same bits (tests/test_retrieval.py builds each one
+ * and compares; bench/archive/retrieval/knn_widths_bitcheck.py compares each with its form
  * before this layer, when each loop was written out three times). v16_reduce_min and
- * v16_mask_min only take minima, which are exact in any order. */
+ * v16_mask_min only take minima, which are exact in any order (no NaN reaches them: the
+ * index refuses non-finite data and queries). */
 #if defined(__AVX512F__)
 typedef __m512 v16;
 static inline v16 v16_set1(float x) { return _mm512_set1_ps(x); }
