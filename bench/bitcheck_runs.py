@@ -8,9 +8,10 @@ the learner, native in fp32), runs the binary on a tiny cartpole-balance config 
 suite's `flag_overrides`: 25-step episodes, 32-32 networks, 300 steps, a checkpoint every
 100) in this tree and in `git archive BASE` (each in its own temporary directory and
 process, one thread), and compares the final checkpoint's learner state (every tensor and
-number) and the evaluation returns bit for bit. Prints one line per case and exits 1 if any
-differs. A case that does not run at BASE (an algorithm it does not have) is reported as
-such, not as a difference.
+number), the evaluation returns and every logged metric (metrics.jsonl and evals.jsonl rows,
+keys in order, but for wall times: `wall`, perf/*, eval/seconds) bit for bit. Prints one
+line per case and exits 1 if any differs. A case that does not run at BASE (an algorithm
+it does not have) is reported as such, not as a difference.
 """
 
 from __future__ import annotations
@@ -71,13 +72,22 @@ def differences(a, b, path: str = "agent") -> list[str]:
     return [] if a == b else [path]
 
 
-def outcome(workdir: str) -> tuple[dict, list[float]]:
+def logged(workdir: str, name: str) -> list[list]:
+    """A JSONL file's rows as [key, value] lists in order, without the wall times."""
+    with open(os.path.join(workdir, name)) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    return [[[k, v] for k, v in r.items()
+             if k != "wall" and not k.startswith("perf/") and k != "eval/seconds"] for r in rows]
+
+
+def outcome(workdir: str) -> tuple[dict, list[float], list[list]]:
     import torch
 
     state = torch.load(os.path.join(workdir, "checkpoint.pt"), weights_only=True)
     with open(os.path.join(workdir, "evals.jsonl")) as f:
         returns = [json.loads(line)["eval/return"] for line in f if line.strip()]
-    return state["agent"], returns
+    return state["agent"], returns, logged(workdir, "metrics.jsonl") + logged(workdir,
+                                                                             "evals.jsonl")
 
 
 def main() -> int:
@@ -115,10 +125,12 @@ def main() -> int:
                     failed = True
                     print(f"{name:20} FAILED in this tree: {new.stderr.strip()[-300:]}")
                     continue
-                (sa, ra), (sb, rb) = outcome(work["base"]), outcome(work["head"])
+                (sa, ra, la), (sb, rb, lb) = outcome(work["base"]), outcome(work["head"])
                 diff = differences(sa, sb) + ([] if ra == rb else ["evaluation returns"])
+                diff += [] if la == lb else [f"logged metrics ({len(la)} vs {len(lb)} rows)"]
                 failed |= bool(diff)
-                print(f"{name:20} " + ("bit-identical (learner state, evaluation returns)"
+                print(f"{name:20} " + ("bit-identical (learner state, evaluation returns, "
+                                       f"{len(la)} logged rows)"
                                        if not diff else "DIFFERS: " + ", ".join(diff[:6])))
     print("every case bit-identical" if not failed else "some cases differ")
     return 1 if failed else 0

@@ -18,11 +18,28 @@ import numpy as np
 import torch
 
 from ira import configlib, losses
+from ira import metric_keys as mk
 from ira import native_update as nu
 from ira.algorithms import LearnerDefaults
 from ira.buffers import ActionBuffer, Batch
 from ira.networks import Actor, EnsembleCritic, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
+
+# The update's losses and batch means, one table for both update paths: the key, the
+# native kernel's slot for it (native_update.M_*) and the part of the update that logs it
+# (None: every update; Agent._logged_parts). The PyTorch update fills the same slots.
+METRICS = (
+    (mk.TRAIN_CRITIC_LOSS, nu.M_CRITIC, None),
+    (mk.TRAIN_TD_LOSS, nu.M_TD, None),
+    (mk.TRAIN_Q1, nu.M_Q1, None),
+    (mk.TRAIN_TARGET_Q, nu.M_Y, None),
+    (mk.TRAIN_Q2, nu.M_Q2, "twin"),
+    (mk.TRAIN_RDE_LOSS, nu.M_RDE, "rde"),
+    (mk.TRAIN_INFONCE_LOSS, nu.M_RDE, "infonce"),  # the PyTorch update's only
+    (mk.TRAIN_PEER_LOSS, nu.M_RDE, "peer"),
+    (mk.TRAIN_ACTOR_LOSS, nu.M_ACTOR, "actor"),
+    (mk.TRAIN_GAG_LOSS, nu.M_GAG, "gag"),
+)
 
 
 class Agent(LearnerDefaults):
@@ -209,26 +226,15 @@ class Agent(LearnerDefaults):
         if not want_metrics:
             return None
         with torch.no_grad():
-            m = {
-                "train/critic_loss": critic_loss.detach(),
-                "train/td_loss": td.detach(),
-                "train/q1": q[0].mean(),
-                "train/target_q": target.mean(),
-            }
+            values = {nu.M_CRITIC: critic_loss.detach(), nu.M_TD: td.detach(),
+                      nu.M_Q1: q[0].mean(), nu.M_Y: target.mean(), nu.M_RDE: extra.detach()}
             if q.shape[0] > 1:
-                m["train/q2"] = q[1].mean()
-            if rep == "rde":
-                m["train/rde_loss"] = extra.detach()
-            elif rep == "infonce":
-                m["train/infonce_loss"] = extra.detach()
-            elif self.peer_beta > 0:
-                m["train/peer_loss"] = extra.detach()
+                values[nu.M_Q2] = q[1].mean()
             if actor_loss is not None:
-                m["train/actor_loss"] = actor_loss.detach()
+                values[nu.M_ACTOR] = actor_loss.detach()
             if gag is not None:
-                m["train/gag_loss"] = gag.detach()
-            if self.uses_retrieval:
-                m["train/mu"] = torch.tensor(mu)
+                values[nu.M_GAG] = gag.detach()
+            m = self._metrics(values, guided, update_actor, mu)
             if retrieved is not None:
                 m.update(self._retrieval_metrics(pi.detach(), retrieved["distances"],
                                                  retrieved["a_opt"], retrieved.get("target_q"),
@@ -239,14 +245,35 @@ class Agent(LearnerDefaults):
             m.update(self._activity_metrics(obs))
         return m
 
+    def _logged_parts(self, guided: bool, update_actor: bool) -> set[str]:
+        """The parts of this update whose METRICS entries are logged."""
+        parts = {"twin"} if self.critic.num_members > 1 else set()
+        representation = self.representation if guided else "none"
+        if representation in ("rde", "infonce"):
+            parts.add(representation)
+        elif self.peer_beta > 0:
+            parts.add("peer")
+        if update_actor:
+            parts.update(("actor", "gag") if guided else ("actor",))
+        return parts
+
+    def _metrics(self, values, guided: bool, update_actor: bool, mu: float
+                 ) -> dict[str, torch.Tensor]:
+        """METRICS' entries for this update from `values` (slot -> 0-d tensor: the PyTorch
+        update's dict or the kernel's metrics vector), and mu where the learner retrieves."""
+        m = mk.from_slots(METRICS, values, self._logged_parts(guided, update_actor))
+        if self.uses_retrieval:
+            m[mk.TRAIN_MU] = torch.tensor(mu)
+        return m
+
     @torch.no_grad()
     def _activity_metrics(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Q1's last hidden layer at (s, pi(s)) after the update, obs [B, O]
         (`losses.unit_activity`): a critic going silent starves the actor of gradient."""
         phi = self.critic.q1_features(obs, self.actor(obs))[1]             # [B, H]
         d = losses.unit_activity(phi)
-        return {"train/q1_active_units": d["active_units"],
-                "train/q1_silent_states": d["silent_states"]}
+        return {mk.TRAIN_Q1_ACTIVE_UNITS: d["active_units"],
+                mk.TRAIN_Q1_SILENT_STATES: d["silent_states"]}
 
     def _dq_da(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """dQ_1(s, a)/da at `action` for each state: obs [B, O], action [B, A] -> [B, A]."""
@@ -261,15 +288,15 @@ class Agent(LearnerDefaults):
         """GAG against the policy gradient on this batch (`losses.gag_diagnostics`), and the
         target-Q gain of a_opt over pi(s): min_i Q'_i(s, a_opt) - min_i Q'_i(s, pi(s)).
         obs [B, O], pi, a_opt, dq_da [B, A], target_q [B, K] (None without ranking)."""
-        m = {"ira/gag_weight": torch.as_tensor(gag_weight, dtype=torch.float32).detach(),
-             "ira/q_weight": torch.as_tensor(q_weight, dtype=torch.float32).detach()}
+        m = {mk.IRA_GAG_WEIGHT: torch.as_tensor(gag_weight, dtype=torch.float32).detach(),
+             mk.IRA_Q_WEIGHT: torch.as_tensor(q_weight, dtype=torch.float32).detach()}
         if float(gag_weight) != 0.0:  # without GAG's pull its ratio and cosine are undefined
             d = losses.gag_diagnostics(dq_da, pi, a_opt, gag_weight, q_weight,
                                        self.gag_reduction)
-            m.update({"ira/gag_grad_ratio": d["grad_ratio"], "ira/gag_cosine": d["cosine"]})
+            m.update({mk.IRA_GAG_GRAD_RATIO: d["grad_ratio"], mk.IRA_GAG_COSINE: d["cosine"]})
         if target_q is not None:
             q_pi = self.critic_target(obs, pi).min(dim=0).values
-            m["ira/opt_gain"] = (target_q.max(dim=1).values - q_pi).mean()
+            m[mk.IRA_OPT_GAIN] = (target_q.max(dim=1).values - q_pi).mean()
         return m
 
     @staticmethod
@@ -278,13 +305,13 @@ class Agent(LearnerDefaults):
                            ) -> dict[str, torch.Tensor]:
         """IRA's per-update metrics: pi, a_opt [B, A]; distances [B, K]; target_q [B, K] and
         opt [B] when the neighbours were ranked (None for NNTD3)."""
-        m = {"ira/distance_mean": distances.mean(),
-             "ira/distance_kth": distances[:, -1].mean(),
-             "ira/pi_minus_opt": (pi - a_opt).abs().mean()}
+        m = {mk.IRA_DISTANCE_MEAN: distances.mean(),
+             mk.IRA_DISTANCE_KTH: distances[:, -1].mean(),
+             mk.IRA_PI_MINUS_OPT: (pi - a_opt).abs().mean()}
         if target_q is not None:
-            m["ira/neighbour_q_mean"] = target_q.mean()
-            m["ira/neighbour_q_spread"] = (target_q.max(1).values - target_q.min(1).values).mean()
-            m["ira/opt_is_nearest"] = (opt == 0).float().mean()
+            m[mk.IRA_NEIGHBOUR_Q_MEAN] = target_q.mean()
+            m[mk.IRA_NEIGHBOUR_Q_SPREAD] = (target_q.max(1).values - target_q.min(1).values).mean()
+            m[mk.IRA_OPT_IS_NEAREST] = (opt == 0).float().mean()
         return m
 
     def _update_native(self, batch: Batch, update_actor: bool, guided: bool,
@@ -302,20 +329,7 @@ class Agent(LearnerDefaults):
         if not want_metrics:
             return None
         v = values.clone()
-        m = {"train/critic_loss": v[nu.M_CRITIC], "train/td_loss": v[nu.M_TD],
-             "train/q1": v[nu.M_Q1], "train/target_q": v[nu.M_Y]}
-        if self.critic.num_members > 1:
-            m["train/q2"] = v[nu.M_Q2]
-        if guided and self.representation == "rde":
-            m["train/rde_loss"] = v[nu.M_RDE]
-        elif self.peer_beta > 0:
-            m["train/peer_loss"] = v[nu.M_RDE]
-        if update_actor:
-            m["train/actor_loss"] = v[nu.M_ACTOR]
-            if guided:
-                m["train/gag_loss"] = v[nu.M_GAG]
-        if self.uses_retrieval:
-            m["train/mu"] = torch.tensor(mu)
+        m = self._metrics(v, guided, update_actor, mu)
         if guided:
             ranked = self.k > 1
             target_q = self._native.target_q if ranked else None

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ira import metric_keys as mk
 from ira.agent import Agent
 from ira.algorithms import LearnerDefaults
 from ira.buffers import Batch
@@ -287,10 +288,10 @@ class ALHAgent(LearnerDefaults):
         z_0 = torch.randn(x.shape, generator=g, device=self.device)
         loss_h0 = self.model.reconstruction(x, h0, z_0)  # with the decoder just stepped
         self.h0_opt.step(torch.autograd.grad(loss_h0, h0)[0])
-        return {"alh/memory_loss": loss.detach(), "alh/recon_h1": loss_h_1.detach(),
-                "alh/recon_h": loss_h.detach(),
-                "alh/diversity": diversity.detach(),
-                "alh/recon_h0": loss_h0.detach()}
+        return {mk.ALH_MEMORY_LOSS: loss.detach(), mk.ALH_RECON_H1: loss_h_1.detach(),
+                mk.ALH_RECON_H: loss_h.detach(),
+                mk.ALH_DIVERSITY: diversity.detach(),
+                mk.ALH_RECON_H0: loss_h0.detach()}
 
     @torch.no_grad()
     def batch_hypotheses(self, batch: Batch) -> torch.Tensor:
@@ -316,8 +317,8 @@ class ALHAgent(LearnerDefaults):
             return None
         metrics.update(memory or {})
         with torch.no_grad():
-            metrics["alh/hypothesis_norm"] = h.norm(dim=-1).mean()
-            metrics["alh/h0_norm"] = self.h0.detach().norm()
+            metrics[mk.ALH_HYPOTHESIS_NORM] = h.norm(dim=-1).mean()
+            metrics[mk.ALH_H0_NORM] = self.h0.detach().norm()
         return metrics
 
     # ------------------------------------------------------------------ state

@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ira import metric_keys as mk
+
 
 @dataclasses.dataclass(frozen=True)
 class Clock:
@@ -188,7 +190,7 @@ class JsonlSink(Sink):
         self.files = {k: open(p, "a", encoding="utf-8") for k, p in self.paths.items()}
 
     def scalars(self, clock: Clock, values: dict[str, float]) -> None:
-        target = "evals" if any(k.startswith("eval/") for k in values) else "metrics"
+        target = "evals" if any(k.startswith(mk.EVAL_PREFIX) for k in values) else "metrics"
         row = {"step": clock.step, "frame": clock.frame, "update": clock.update,
                "wall": round(clock.wall, 3)}
         row.update({k: (v if np.isfinite(v) else str(v)) for k, v in values.items()})
@@ -297,8 +299,8 @@ class ConsoleSink(Sink):
 
     def scalars(self, clock: Clock, values: dict[str, float]) -> None:
         self.advance(clock.step)
-        if "eval/return" in values:
-            self.last_eval = values["eval/return"]
+        if mk.EVAL_RETURN in values:
+            self.last_eval = values[mk.EVAL_RETURN]
             self.text(clock, eval_line(clock, values))
         elif summary_due(self.every, clock.step, self._last_print, values):
             self._last_print = clock.step
@@ -315,8 +317,8 @@ class ConsoleSink(Sink):
             self.bar.close()
 
 
-SUMMARY_KEYS = ("train/critic_loss", "train/actor_loss", "train/q1", "train/episode_return",
-                "train/alpha", "train/value_loss", "train/policy_loss", "train/approx_kl")
+SUMMARY_KEYS = (mk.TRAIN_CRITIC_LOSS, mk.TRAIN_ACTOR_LOSS, mk.TRAIN_Q1, mk.TRAIN_EPISODE_RETURN,
+                mk.TRAIN_ALPHA, mk.TRAIN_VALUE_LOSS, mk.TRAIN_POLICY_LOSS, mk.TRAIN_APPROX_KL)
 
 
 def eval_line(clock: Clock, values: dict[str, float]) -> str:
@@ -329,7 +331,7 @@ def summary_due(every: int, step: int, last: int, values: dict[str, float]) -> b
     """Whether a training row gets the console's summary line: the first learner row
     (PPO's too) in each `every` steps after the one at step `last`."""
     return bool(every) and step // every != last // every and \
-        ("train/critic_loss" in values or "train/value_loss" in values)
+        (mk.TRAIN_CRITIC_LOSS in values or mk.TRAIN_VALUE_LOSS in values)
 
 
 def summary_line(clock: Clock, values: dict[str, float]) -> str:

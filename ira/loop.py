@@ -22,6 +22,7 @@ import torch
 
 from ira import algorithms, configlib, envs, faults
 from ira import checkpoint as ckpt
+from ira import metric_keys as mk
 from ira.buffers import ActionBuffer, ReplayBuffer
 from ira.evaluation import evaluate, value_gap
 from ira.logger import Clock, Logger
@@ -219,8 +220,8 @@ class Trainer:
         self._obs = step.obs
         if step.last:
             self.state.episode += 1
-            self.logger.scalars(self.clock(), {"train/episode_return": self._episode_return,
-                                               "train/episode": self.state.episode})
+            self.logger.scalars(self.clock(), {mk.TRAIN_EPISODE_RETURN: self._episode_return,
+                                               mk.TRAIN_EPISODE: self.state.episode})
             self._obs = None
 
     def _log_train(self, metrics: dict[str, torch.Tensor]) -> None:
@@ -234,7 +235,7 @@ class Trainer:
         now = time.time()
         if hasattr(self, "_last_rate_t"):
             dt = now - self._last_rate_t
-            values["perf/updates_per_s"] = (self.agent.num_updates - self._last_rate_u) / dt
+            values[mk.PERF_UPDATES_PER_S] = (self.agent.num_updates - self._last_rate_u) / dt
         self._last_rate_t, self._last_rate_u = now, self.agent.num_updates
         self.logger.scalars(self.clock(), values)
 
@@ -249,18 +250,18 @@ class Trainer:
                           bodies=hooks.bodies_fn(self) if hooks else None)
         clock = self.clock()
         self.state.evals.append([clock.step, clock.frame, result.mean, result.std])
-        values = {"eval/return": result.mean, "eval/return_std": result.std,
-                  "eval/length": float(np.mean(result.lengths)),
-                  "eval/seconds": time.time() - t0}
+        values = {mk.EVAL_RETURN: result.mean, mk.EVAL_RETURN_STD: result.std,
+                  mk.EVAL_LENGTH: float(np.mean(result.lengths)),
+                  mk.EVAL_SECONDS: time.time() - t0}
         rec = result.records[0] if result.records else None
         if rec is not None:  # the overestimation gap on the recorded episode
             min_q = rec.q.min(axis=1)
-            values["eval/q_mean"] = float(min_q.mean())
-            values["eval/mc_return_mean"] = float(rec.mc_return.mean())
-            values["eval/overestimation"] = float((min_q - rec.mc_return).mean())
+            values[mk.EVAL_Q_MEAN] = float(min_q.mean())
+            values[mk.EVAL_MC_RETURN_MEAN] = float(rec.mc_return.mean())
+            values[mk.EVAL_OVERESTIMATION] = float((min_q - rec.mc_return).mean())
             gap = value_gap(min_q, rec.mc_return, rec.discount, c.agent.discount)
             if gap is not None:  # only the steps whose MC return is nearly complete
-                values.update({f"eval/head_{k}": v for k, v in gap.items()})
+                values.update({f"{mk.EVAL_HEAD_PREFIX}{k}": v for k, v in gap.items()})
         self.logger.scalars(clock, values)
         for r in result.records:
             self.logger.episode(clock, r)

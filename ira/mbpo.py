@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ira import losses
+from ira import metric_keys as mk
 from ira.buffers import Batch, ReplayBuffer, check_fits
 from ira.loop import NonFiniteError, Trainer
 from ira.networks import flat_grad, flatten_parameters_
@@ -228,12 +229,12 @@ class EnsembleDynamics:
         train_mse, train_nll = self.scores(x_tr[shown], y_tr[shown])
         self.fits += 1
         e = self.elites
-        out = {"mbpo/holdout_mse": mse[e].mean(), "mbpo/holdout_nll": nll[e].mean(),
-               "mbpo/train_mse": train_mse[e].mean(), "mbpo/train_nll": train_nll[e].mean(),
-               "mbpo/model_epochs": epochs, "mbpo/transitions": inputs.shape[0],
-               "mbpo/max_log_var": self.net.max_log_var.detach().mean(),
-               "mbpo/min_log_var": self.net.min_log_var.detach().mean()}
-        out.update({f"mbpo/elite_{j}": int(i) for j, i in enumerate(e)})  # best first
+        out = {mk.MBPO_HOLDOUT_MSE: mse[e].mean(), mk.MBPO_HOLDOUT_NLL: nll[e].mean(),
+               mk.MBPO_TRAIN_MSE: train_mse[e].mean(), mk.MBPO_TRAIN_NLL: train_nll[e].mean(),
+               mk.MBPO_MODEL_EPOCHS: epochs, mk.MBPO_TRANSITIONS: inputs.shape[0],
+               mk.MBPO_MAX_LOG_VAR: self.net.max_log_var.detach().mean(),
+               mk.MBPO_MIN_LOG_VAR: self.net.min_log_var.detach().mean()}
+        out.update({f"{mk.MBPO_ELITE_PREFIX}{j}": int(i) for j, i in enumerate(e)})  # best first
         return {k: float(v) for k, v in out.items()}
 
     # ------------------------------------------------------------------ prediction
@@ -310,8 +311,8 @@ class MBPOAgent(SACAgent):
         if capacity != self.model_buffer.capacity:
             self.model_buffer.resize(capacity)
         metrics.update(self.branch(replay, self.rollout_length))
-        metrics["perf/model_fit_s"] = t1 - t0
-        metrics["perf/rollout_s"] = time.perf_counter() - t1
+        metrics[mk.PERF_MODEL_FIT_S] = t1 - t0
+        metrics[mk.PERF_ROLLOUT_S] = time.perf_counter() - t1
         return metrics
 
     @torch.no_grad()
@@ -332,9 +333,9 @@ class MBPOAgent(SACAgent):
             self.model_buffer.add_batch(obs, action, reward, torch.ones(n), next_obs)
             reward_sum += reward.sum(dtype=torch.float64)
             obs = next_obs
-        return {"mbpo/rollout_length": float(length),
-                "mbpo/model_buffer_size": float(self.model_buffer.size),
-                "mbpo/model_reward_mean": float(reward_sum) / (n * max(length, 1))}
+        return {mk.MBPO_ROLLOUT_LENGTH: float(length),
+                mk.MBPO_MODEL_BUFFER_SIZE: float(self.model_buffer.size),
+                mk.MBPO_MODEL_REWARD_MEAN: float(reward_sum) / (n * max(length, 1))}
 
     def training_batch(self, replay: ReplayBuffer, batch_size: int,
                        device: torch.device | str = "cpu") -> Batch:

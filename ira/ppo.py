@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from ira import faults, losses
+from ira import metric_keys as mk
 from ira.algorithms import LearnerDefaults
 from ira.loop import Trainer
 from ira.networks import TanhMLP, flat_grad, flatten_parameters_
@@ -300,17 +301,17 @@ class PPOAgent(LearnerDefaults):
         if not want_metrics:
             return None
         f64 = torch.float64
-        m = {"train/policy_loss": policy_loss.detach(), "train/value_loss": value_loss.detach(),
-             "train/entropy": entropy.detach(), "train/approx_kl": approx_kl,
-             "train/clip_fraction": clipped / steps,
-             "train/lr": torch.tensor(self.opt.lr, dtype=f64),
-             "train/std": self.net.log_std.detach().exp().mean(),
-             "train/epochs": torch.tensor(steps / self.minibatches, dtype=f64),
-             "train/value_mean": value.mean() * self.return_scale(),  # reward units
-             "train/return_scale": torch.tensor(self.return_scale(), dtype=f64)}
+        m = {mk.TRAIN_POLICY_LOSS: policy_loss.detach(), mk.TRAIN_VALUE_LOSS: value_loss.detach(),
+             mk.TRAIN_ENTROPY: entropy.detach(), mk.TRAIN_APPROX_KL: approx_kl,
+             mk.TRAIN_CLIP_FRACTION: clipped / steps,
+             mk.TRAIN_LR: torch.tensor(self.opt.lr, dtype=f64),
+             mk.TRAIN_STD: self.net.log_std.detach().exp().mean(),
+             mk.TRAIN_EPOCHS: torch.tensor(steps / self.minibatches, dtype=f64),
+             mk.TRAIN_VALUE_MEAN: value.mean() * self.return_scale(),  # reward units
+             mk.TRAIN_RETURN_SCALE: torch.tensor(self.return_scale(), dtype=f64)}
         var_returns = returns.var(unbiased=False)
         if float(var_returns) > 0:  # undefined for constant returns: left out, not faked
-            m["train/explained_variance"] = 1.0 - (returns - value).var(unbiased=False) \
+            m[mk.TRAIN_EXPLAINED_VARIANCE] = 1.0 - (returns - value).var(unbiased=False) \
                 / var_returns
         return m
 

@@ -27,11 +27,26 @@ import numpy as np
 import torch
 
 from ira import losses
+from ira import metric_keys as mk
 from ira import native_update as nu
 from ira.algorithms import LearnerDefaults
 from ira.buffers import Batch
 from ira.networks import EnsembleCritic, SquashedGaussianActor, flat_grad, flatten_parameters_
 from ira.optim import FlatAdam
+
+# The update's losses and means, one table for both update paths: the key, the native
+# kernel's slot for it (native_update.M_*) and the part of the update that logs it (None:
+# every update; "twin": two or more critics; "actor": the updates with the actor step).
+METRICS = (
+    (mk.TRAIN_CRITIC_LOSS, nu.M_CRITIC, None),
+    (mk.TRAIN_Q1, nu.M_Q1, None),
+    (mk.TRAIN_TARGET_Q, nu.M_Y, None),
+    (mk.TRAIN_ALPHA, nu.M_ALPHA, None),
+    (mk.TRAIN_Q2, nu.M_Q2, "twin"),
+    (mk.TRAIN_ACTOR_LOSS, nu.M_ACTOR, "actor"),
+    (mk.TRAIN_TEMPERATURE_LOSS, nu.M_TEMPERATURE, "actor"),
+    (mk.TRAIN_ENTROPY, nu.M_ENTROPY, "actor"),  # -mean log pi: a one-sample estimate
+)
 
 
 class SACAgent(LearnerDefaults):
@@ -138,15 +153,20 @@ class SACAgent(LearnerDefaults):
         if not want_metrics:
             return None
         with torch.no_grad():
-            m = {"train/critic_loss": critic_loss.detach(), "train/q1": q[0].mean(),
-                 "train/target_q": target.mean(), "train/alpha": alpha}
+            values = {nu.M_CRITIC: critic_loss.detach(), nu.M_Q1: q[0].mean(),
+                      nu.M_Y: target.mean(), nu.M_ALPHA: alpha}
             if q.shape[0] > 1:
-                m["train/q2"] = q[1].mean()
+                values[nu.M_Q2] = q[1].mean()
             if actor_loss is not None:
-                m["train/actor_loss"] = actor_loss.detach()
-                m["train/temperature_loss"] = temperature_loss.detach()
-                m["train/entropy"] = -log_prob.detach().mean()  # a one-sample estimate
-        return m
+                values[nu.M_ACTOR] = actor_loss.detach()
+                values[nu.M_TEMPERATURE] = temperature_loss.detach()
+                values[nu.M_ENTROPY] = -log_prob.detach().mean()
+        return mk.from_slots(METRICS, values, self._logged_parts(actor_loss is not None))
+
+    def _logged_parts(self, update_actor: bool) -> set[str]:
+        """The parts of this update whose METRICS entries are logged."""
+        return ({"twin"} if self.critic.num_members > 1 else set()) | (
+            {"actor"} if update_actor else set())
 
     def _update_native(self, batch: Batch, want_metrics: bool
                        ) -> dict[str, torch.Tensor] | None:
@@ -161,16 +181,7 @@ class SACAgent(LearnerDefaults):
         self.num_updates += 1
         if not want_metrics:
             return None
-        v = values.clone()
-        m = {"train/critic_loss": v[nu.M_CRITIC], "train/q1": v[nu.M_Q1],
-             "train/target_q": v[nu.M_Y], "train/alpha": v[nu.M_ALPHA]}
-        if self.critic.num_members > 1:
-            m["train/q2"] = v[nu.M_Q2]
-        if update_actor:
-            m["train/actor_loss"] = v[nu.M_ACTOR]
-            m["train/temperature_loss"] = v[nu.M_TEMPERATURE]
-            m["train/entropy"] = v[nu.M_ENTROPY]
-        return m
+        return mk.from_slots(METRICS, values.clone(), self._logged_parts(update_actor))
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:

@@ -59,6 +59,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+from ira import metric_keys as mk  # noqa: E402
 from ira.runinfo import read_jsonl  # noqa: E402
 from tools import gym_table  # noqa: E402
 
@@ -94,9 +95,9 @@ def value_columns(dirpath: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarra
     keys, else from a values.jsonl written by `tools/replay_mcap.py values RUN --jsonl`
     (runs from before those keys existed), else nan. Whole-episode means are not used: their
     MC returns are cut short near the time limit."""
-    if any("eval/head_q" in r for r in rows):
-        return (np.array([float(r.get("eval/head_q", np.nan)) for r in rows]),
-                np.array([float(r.get("eval/head_mc_return", np.nan)) for r in rows]))
+    if any(mk.EVAL_HEAD_Q in r for r in rows):
+        return (np.array([float(r.get(mk.EVAL_HEAD_Q, np.nan)) for r in rows]),
+                np.array([float(r.get(mk.EVAL_HEAD_MC_RETURN, np.nan)) for r in rows]))
     path = os.path.join(dirpath, "values.jsonl")
     by_step = {v["step"]: v for v in read_jsonl(path) if v.get("index", 0) == 0} \
         if os.path.exists(path) else {}
@@ -152,7 +153,7 @@ def find_runs(roots: list[str], max_frames: int | None = None,
         q, mc = value_columns(dirpath, rows)
         runs.append(Run(
             path=dirpath, task=task, method=method,
-            seed=seed, frames=col("frame"), returns=col("eval/return"), q_mean=q,
+            seed=seed, frames=col("frame"), returns=col(mk.EVAL_RETURN), q_mean=q,
             mc_return=mc, wall=col("wall"), last_evals=config.get("score_last_evals", 10),
             backend=config.get("agent", {}).get("backend", "torch")))
     if not runs:
@@ -491,24 +492,24 @@ def plot_overestimation(groups, out: str, methods: list[str] | None = None
 
 DIAGNOSTICS = [  # (title, [(metric key, label)]) per panel of diagnostics_<task>.png
     ("neighbours' target-Q spread (max - min over k) vs Q (log scale)",
-     [("ira/neighbour_q_spread", "spread"), ("train/q1", "Q1 (train batch)")]),
-    ("a_opt is the nearest neighbour (share of states)", [("ira/opt_is_nearest", "share")]),
-    ("L-inf distances", [("ira/distance_mean", "mean over k"), ("ira/distance_kth", "k-th"),
-                         ("ira/pi_minus_opt", "|pi(s) - a_opt| (mean abs)")]),
-    ("loss terms", [("train/gag_loss", "GAG"), ("train/rde_loss", "RDE"),
-                    ("train/td_loss", "TD")]),
-    ("mu", [("train/mu", "mu")]),
+     [(mk.IRA_NEIGHBOUR_Q_SPREAD, "spread"), (mk.TRAIN_Q1, "Q1 (train batch)")]),
+    ("a_opt is the nearest neighbour (share of states)", [(mk.IRA_OPT_IS_NEAREST, "share")]),
+    ("L-inf distances", [(mk.IRA_DISTANCE_MEAN, "mean over k"), (mk.IRA_DISTANCE_KTH, "k-th"),
+                         (mk.IRA_PI_MINUS_OPT, "|pi(s) - a_opt| (mean abs)")]),
+    ("loss terms", [(mk.TRAIN_GAG_LOSS, "GAG"), (mk.TRAIN_RDE_LOSS, "RDE"),
+                    (mk.TRAIN_TD_LOSS, "TD")]),
+    ("mu", [(mk.TRAIN_MU, "mu")]),
     ("GAG's pull / the policy gradient's (median over states, log scale)",
-     [("ira/gag_grad_ratio", "||dGAG/da|| / ||dQ/da||")]),
+     [(mk.IRA_GAG_GRAD_RATIO, "||dGAG/da|| / ||dQ/da||")]),
     ("GAG vs Q ascent, and what a_opt gains",
-     [("ira/gag_cosine", "cosine"), ("ira/opt_gain", "Q'(s, a_opt) - Q'(s, pi(s))")]),
+     [(mk.IRA_GAG_COSINE, "cosine"), (mk.IRA_OPT_GAIN, "Q'(s, a_opt) - Q'(s, pi(s))")]),
 ]
 
 
 def read_metrics(run: Run) -> dict[str, np.ndarray]:
     """A run's metrics.jsonl as columns over the rows that have train/* values."""
     path = os.path.join(run.path, "metrics.jsonl")
-    rows = [r for r in read_jsonl(path) if "train/td_loss" in r] if os.path.exists(path) else []
+    rows = [r for r in read_jsonl(path) if mk.TRAIN_TD_LOSS in r] if os.path.exists(path) else []
     keys = {k for r in rows for k in r}
     return {k: np.array([float(r.get(k, np.nan)) for r in rows]) for k in keys}
 
@@ -527,7 +528,7 @@ def ira_diagnostics(groups, out: str) -> list[list[str]]:
     for task in sorted(groups):
         per_method = {}
         for m in sorted(groups[task]):
-            cols = [c for c in map(read_metrics, groups[task][m]) if "ira/opt_is_nearest" in c]
+            cols = [c for c in map(read_metrics, groups[task][m]) if mk.IRA_OPT_IS_NEAREST in c]
             if cols:
                 n = min(len(c["frame"]) for c in cols)
                 per_method[m] = (cols[0]["frame"][:n], {

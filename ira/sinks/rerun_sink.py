@@ -44,6 +44,7 @@ import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
 from ira import logger as logger_lib  # noqa: E402
+from ira import metric_keys as mk  # noqa: E402
 from ira.logger import Clock, EpisodeRecord, Sink  # noqa: E402
 from ira.sinks import scene as scene_lib  # noqa: E402
 from ira.sinks.media import encode_jpeg  # noqa: E402, F401 (also re-exported for the tools)
@@ -96,20 +97,20 @@ class Plot:
 
 
 TRAINING = (
-    Plot("Returns", (("eval/return", "evaluation return (mean)"),
-                     ("train/episode_return", "training episode return")), legend="RightBottom"),
-    Plot("Critic loss (TD)", (("train/critic_loss", "critic loss"),
-                              ("train/td_loss", "TD"), ("train/rde_loss", "RDE"),
-                              ("train/infonce_loss", "InfoNCE"),
-                              ("train/peer_loss", "PEER"),
-                              ("train/value_loss", "PPO value loss")), legend="LeftTop",
+    Plot("Returns", ((mk.EVAL_RETURN, "evaluation return (mean)"),
+                     (mk.TRAIN_EPISODE_RETURN, "training episode return")), legend="RightBottom"),
+    Plot("Critic loss (TD)", ((mk.TRAIN_CRITIC_LOSS, "critic loss"),
+                              (mk.TRAIN_TD_LOSS, "TD"), (mk.TRAIN_RDE_LOSS, "RDE"),
+                              (mk.TRAIN_INFONCE_LOSS, "InfoNCE"),
+                              (mk.TRAIN_PEER_LOSS, "PEER"),
+                              (mk.TRAIN_VALUE_LOSS, "PPO value loss")), legend="LeftTop",
          names=(("rde", "Critic loss = TD + RDE"), ("infonce", "Critic loss = TD + InfoNCE"),
                 ("peer", "Critic loss = TD + PEER"), ("sac", "Critic loss (soft TD)"),
                 ("mbpo", "Critic loss (soft TD, real and model data)"),
                 ("ppo", "Value loss"))),
-    Plot("Actor loss = -Q", (("train/actor_loss", "actor loss"),
-                             ("train/actor_q_loss", "-Q"), ("train/gag_loss", "GAG"),
-                             ("train/policy_loss", "PPO policy loss")),
+    Plot("Actor loss = -Q", ((mk.TRAIN_ACTOR_LOSS, "actor loss"),
+                             (mk.TRAIN_ACTOR_Q_LOSS, "-Q"), (mk.TRAIN_GAG_LOSS, "GAG"),
+                             (mk.TRAIN_POLICY_LOSS, "PPO policy loss")),
          legend="LeftBottom",
          names=(("best_of_k", "Actor loss = -Q + GAG"),
                 ("nearest", "Actor loss = -Q + pull to the nearest action"),
@@ -117,51 +118,51 @@ TRAINING = (
                 ("mbpo", "Actor loss = alpha log pi - min Q"),
                 ("ppo", "Policy loss (clipped surrogate)"))),
     Plot("Policy: entropy and temperature", (
-        ("train/entropy", "entropy"), ("train/alpha", "SAC temperature"),
-        ("train/temperature_loss", "SAC temperature loss"),
-        ("train/approx_kl", "PPO approx. KL"), ("train/clip_fraction", "PPO clip fraction"),
-        ("train/explained_variance", "PPO explained variance"),
-        ("train/std", "PPO action std")), legend="LeftTop",
+        (mk.TRAIN_ENTROPY, "entropy"), (mk.TRAIN_ALPHA, "SAC temperature"),
+        (mk.TRAIN_TEMPERATURE_LOSS, "SAC temperature loss"),
+        (mk.TRAIN_APPROX_KL, "PPO approx. KL"), (mk.TRAIN_CLIP_FRACTION, "PPO clip fraction"),
+        (mk.TRAIN_EXPLAINED_VARIANCE, "PPO explained variance"),
+        (mk.TRAIN_STD, "PPO action std")), legend="LeftTop",
          only=("sac", "mbpo", "ppo"),
          names=(("ppo", "Policy: entropy, action std, KL, clipping"),)),
-    Plot("Q means", (("train/q1", "Q1 (batch)"), ("train/q2", "Q2 (batch)"),
-                     ("train/target_q", "TD target"), ("eval/q_mean", "eval min-Q"),
-                     ("eval/mc_return_mean", "eval MC return"),
-                     ("ira/neighbour_q_mean", "neighbours' target-Q"),
-                     ("train/value_mean", "PPO value (batch)")), legend="RightBottom",
+    Plot("Q means", ((mk.TRAIN_Q1, "Q1 (batch)"), (mk.TRAIN_Q2, "Q2 (batch)"),
+                     (mk.TRAIN_TARGET_Q, "TD target"), (mk.EVAL_Q_MEAN, "eval min-Q"),
+                     (mk.EVAL_MC_RETURN_MEAN, "eval MC return"),
+                     (mk.IRA_NEIGHBOUR_Q_MEAN, "neighbours' target-Q"),
+                     (mk.TRAIN_VALUE_MEAN, "PPO value (batch)")), legend="RightBottom",
          names=(("ppo", "Values"),)),
     Plot("Critic: Q1's last hidden layer at (s, pi(s))", (
-        ("train/q1_active_units", "share of units on (median over states)"),
-        ("train/q1_silent_states", "share of states with every unit off")),
+        (mk.TRAIN_Q1_ACTIVE_UNITS, "share of units on (median over states)"),
+        (mk.TRAIN_Q1_SILENT_STATES, "share of states with every unit off")),
          legend="RightTop", only=("td3", "alh")),
     Plot("Q - MC return (evaluation)", (
-        ("eval/head_gap", "over steps with a complete return"),
-        ("eval/overestimation", "over the whole episode")), legend="RightTop",
+        (mk.EVAL_HEAD_GAP, "over steps with a complete return"),
+        (mk.EVAL_OVERESTIMATION, "over the whole episode")), legend="RightTop",
          names=(("ppo", "Value - MC return (evaluation)"),)),
-    Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop",
+    Plot("mu and retrieval", ((mk.TRAIN_MU, "mu"),), extra=mk.IRA_PREFIX, legend="LeftTop",
          only=("retrieval",)),
     Plot("GAG against the policy gradient", (
-        ("ira/gag_grad_ratio", "||dGAG/da|| / ||dQ1/da|| (median over states)"),
-        ("ira/gag_cosine", "cosine of GAG's pull and Q ascent"),
-        ("ira/opt_gain", "Q'(s, a_opt) - Q'(s, pi(s))")), legend="RightTop",
+        (mk.IRA_GAG_GRAD_RATIO, "||dGAG/da|| / ||dQ1/da|| (median over states)"),
+        (mk.IRA_GAG_COSINE, "cosine of GAG's pull and Q ascent"),
+        (mk.IRA_OPT_GAIN, "Q'(s, a_opt) - Q'(s, pi(s))")), legend="RightTop",
          only=("retrieval",), names=(("nearest", "The pull to the nearest action against "
                                                  "the policy gradient"),)),
-    Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop", only=("alh",)),
+    Plot("ALH: hypothesis model", (), extra=mk.ALH_PREFIX, legend="LeftTop", only=("alh",)),
     # MBPO's metrics differ in scale by 1e5 (MSE ~0.1, buffer sizes ~1e5): a view per scale.
-    Plot("MBPO: dynamics model error (elites)", (("mbpo/holdout_mse", "held-out MSE"),
-                                                 ("mbpo/train_mse", "training MSE")),
+    Plot("MBPO: dynamics model error (elites)", ((mk.MBPO_HOLDOUT_MSE, "held-out MSE"),
+                                                 (mk.MBPO_TRAIN_MSE, "training MSE")),
          legend="RightTop", only=("mbpo",)),
     Plot("MBPO: model NLL and log-variance bounds", (
-        ("mbpo/holdout_nll", "held-out NLL"), ("mbpo/train_nll", "training NLL"),
-        ("mbpo/max_log_var", "max log-variance (mean)"),
-        ("mbpo/min_log_var", "min log-variance (mean)")), legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: rollouts", (("mbpo/rollout_length", "rollout length k"),
-                            ("mbpo/model_reward_mean", "model reward (mean)")),
+        (mk.MBPO_HOLDOUT_NLL, "held-out NLL"), (mk.MBPO_TRAIN_NLL, "training NLL"),
+        (mk.MBPO_MAX_LOG_VAR, "max log-variance (mean)"),
+        (mk.MBPO_MIN_LOG_VAR, "min log-variance (mean)")), legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: rollouts", ((mk.MBPO_ROLLOUT_LENGTH, "rollout length k"),
+                            (mk.MBPO_MODEL_REWARD_MEAN, "model reward (mean)")),
          legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: epochs per model fit", (("mbpo/model_epochs", "epochs"),), legend="RightTop",
+    Plot("MBPO: epochs per model fit", ((mk.MBPO_MODEL_EPOCHS, "epochs"),), legend="RightTop",
          only=("mbpo",)),
-    Plot("MBPO: data", (("mbpo/model_buffer_size", "model buffer (transitions)"),
-                        ("mbpo/transitions", "real transitions fitted on")),
+    Plot("MBPO: data", ((mk.MBPO_MODEL_BUFFER_SIZE, "model buffer (transitions)"),
+                        (mk.MBPO_TRANSITIONS, "real transitions fitted on")),
          legend="LeftTop", only=("mbpo",)),
 )
 EVALUATION = (
@@ -556,16 +557,16 @@ class RerunSink(Sink):
         Until the run's first recorded episode nothing is written: the segment's layout
         (its first bytes) needs the episode (`View`). The console's summary lines go to
         the log too."""
-        if "train/actor_loss" in values and "train/gag_loss" in values and \
-                values.get("train/mu", 1.0) != 0:  # mu = 0: -Q is the actor loss itself
-            values = {**values, "train/actor_q_loss":
-                      values["train/actor_loss"] - values["train/gag_loss"]}
+        if mk.TRAIN_ACTOR_LOSS in values and mk.TRAIN_GAG_LOSS in values and \
+                values.get(mk.TRAIN_MU, 1.0) != 0:  # mu = 0: -Q is the actor loss itself
+            values = {**values, mk.TRAIN_ACTOR_Q_LOSS:
+                      values[mk.TRAIN_ACTOR_LOSS] - values[mk.TRAIN_GAG_LOSS]}
         row = (clock.step, clock.frame, clock.update)
         for key, value in values.items():
             self._pending.setdefault(key, []).append((*row, value))
         self._pending_rows += len(values)
         line = None
-        if "eval/return" in values:
+        if mk.EVAL_RETURN in values:
             line = logger_lib.eval_line(clock, values)
         elif logger_lib.summary_due(self.console_every, clock.step, self._last_line, values):
             self._last_line = clock.step

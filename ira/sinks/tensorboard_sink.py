@@ -27,6 +27,7 @@ import re
 import time
 from typing import Any
 
+from ira import metric_keys as mk
 from ira.logger import Clock, EpisodeRecord, Sink, jsonl_history
 from ira.sinks import video
 
@@ -129,7 +130,7 @@ class TensorBoardSink(Sink):
         h, w = frames[0].shape[:2]
         image = self._summary.Summary.Image(height=h, width=w, colorspace=3,
                                             encoded_image_string=video.gif_bytes(frames, fps))
-        self._summary_event(clock.step, [self._summary.Summary.Value(tag="eval/video",
+        self._summary_event(clock.step, [self._summary.Summary.Value(tag=mk.EVAL_VIDEO,
                                                                      image=image)])
 
     def flush(self) -> None:

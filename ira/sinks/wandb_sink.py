@@ -27,6 +27,7 @@ import os
 import uuid
 from typing import Any
 
+from ira import metric_keys as mk
 from ira.configlib import ConfigError
 from ira.logger import Clock, EpisodeRecord, Sink, jsonl_history
 from ira.sinks import video
@@ -94,7 +95,7 @@ class WandbSink(Sink):
                                 getattr(self.context, "control_timestep", None))
         path = os.path.join(self.media, f"eval-{clock.step}.mp4")
         video.write_mp4(path, [img for _, img in record.images], fps)
-        self.run.log({"eval/video": self._wandb.Video(path, format="mp4")}, step=clock.step)
+        self.run.log({mk.EVAL_VIDEO: self._wandb.Video(path, format="mp4")}, step=clock.step)
         os.remove(path)  # W&B copied it into the run's media
 
     def close(self) -> None:
