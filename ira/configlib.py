@@ -178,8 +178,10 @@ def settle_auto(config: config_dict.ConfigDict, device: str, notices: list[str])
     """Replaces agent.backend = "auto" and agent.precision = "auto" by what runs here.
 
     backend: "native" (ira/_update.c) where it implements the learner and variant, the
-    device is the CPU and the kernel builds (or a build is cached); else "torch", with a
-    notice when only the missing compiler stood in the way. precision: "bf16" for the TD3
+    device is the CPU and the kernel can be built (a cached build, or gcc: the build itself
+    comes at the run's start, build_native); else "torch", with a notice when only the
+    missing compiler stood in the way. Nothing here compiles, loads a kernel or imports
+    torch or dm_control. precision: "bf16" for the TD3
     learner (TD3, DDPG, IRA and its variants, NNTD3, PEER) on the native backend on a CPU
     with bf16 matrix instructions (bf16_unsupported); else "fp32".
     """
@@ -197,20 +199,48 @@ def settle_auto(config: config_dict.ConfigDict, device: str, notices: list[str])
 
 def _auto_backend(config: config_dict.ConfigDict, spec: AlgorithmSpec, device: str,
                   notices: list[str]) -> str:
-    from ira import native, native_update
+    """Neither builds nor loads the kernel: where it implements the run, native if it can be
+    built (a cached build or gcc, native_update.buildable); the build comes at the run's
+    start (build_native)."""
+    from ira import native_update
 
     layers = len(config.agent.hidden) + 1
     if (device != "cpu" or spec.learner not in NATIVE_LEARNERS or _uses_infonce(config, spec)
             or not 2 <= layers <= native_update.MAX_LAYERS):
         return "torch"
-    try:
-        native_update.load()
-    except native.NativeBuildError as e:  # CompilerNotFound included
-        notices.append(f"notice: {str(e).split(':')[0]}, so the update runs in PyTorch "
-                       "(1.4-2.3x slower than the native one): install gcc, or set "
-                       "--config.agent.backend=torch to choose this without the notice")
+    if not native_update.buildable():
+        notices.append(_torch_update_notice("gcc was not found"))
         return "torch"
     return "native"
+
+
+def _torch_update_notice(why: str) -> str:
+    return (f"notice: {why}, so the update runs in PyTorch (1.4-2.3x slower than the native "
+            "one): install gcc, or set --config.agent.backend=torch to choose this without the "
+            "notice")
+
+
+def build_native(config: config_dict.ConfigDict, raw: config_dict.ConfigDict,
+                 device: str = "cpu", notices: list[str] | None = None
+                 ) -> config_dict.ConfigDict:
+    """At the run's start (ira/main.py), after resolve: builds (or loads the cached build of)
+    the native update that `config` (resolved from `raw`) runs on. Where the build fails and
+    `raw` left agent.backend at "auto", returns `raw` resolved on the PyTorch update, with a
+    notice in `notices` (what resolve did when it built the kernel itself); an explicit
+    agent.backend=native is left to fail where the learner loads the kernel."""
+    if config.agent.backend != "native" or raw.agent.backend != "auto":
+        return config
+    from ira import native, native_update
+
+    try:
+        native_update.load()
+    except native.NativeBuildError as e:
+        if notices is not None:
+            notices.append(_torch_update_notice(str(e).split(":")[0]))
+        torch_raw = config_dict.ConfigDict(raw.to_dict(), type_safe=True)
+        torch_raw.agent.backend = "torch"
+        return resolve(torch_raw, device)
+    return config
 
 
 def _uses_infonce(config: config_dict.ConfigDict, spec: AlgorithmSpec) -> bool:

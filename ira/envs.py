@@ -46,10 +46,36 @@ def make(env_config, seed: int):
                 env_config.time_limit)
 
 
-def known_tasks() -> list[tuple[str, str]]:
-    from dm_control import suite
+# dm_control's suite.ALL_TASKS by domain (dm-control 1.0.52, requirements.lock), so that
+# checking a config's task (configlib.validate) imports neither dm_control nor MuJoCo
+# (2-4 s); tests/test_envs.py checks it against the installed suite.
+DMC_TASKS: dict[str, tuple[str, ...]] = {
+    "acrobot": ("swingup", "swingup_sparse"),
+    "ball_in_cup": ("catch",),
+    "cartpole": ("balance", "balance_sparse", "swingup", "swingup_sparse",
+                 "two_poles", "three_poles"),
+    "cheetah": ("run",),
+    "dog": ("stand", "walk", "trot", "run", "fetch"),
+    "finger": ("spin", "turn_easy", "turn_hard"),
+    "fish": ("upright", "swim"),
+    "hopper": ("stand", "hop"),
+    "humanoid": ("stand", "walk", "run", "run_pure_state"),
+    "humanoid_CMU": ("stand", "walk", "run"),
+    "lqr": ("lqr_2_1", "lqr_6_2"),
+    "manipulator": ("bring_ball", "bring_peg", "insert_ball", "insert_peg"),
+    "pendulum": ("swingup",),
+    "point_mass": ("easy", "hard"),
+    "quadruped": ("walk", "run", "escape", "fetch"),
+    "reacher": ("easy", "hard"),
+    "stacker": ("stack_2", "stack_4"),
+    "swimmer": ("swimmer6", "swimmer15"),
+    "walker": ("stand", "walk", "run"),
+}
 
-    return list(suite.ALL_TASKS)
+
+def known_tasks() -> list[tuple[str, str]]:
+    """dm_control's suite tasks, (domain, task) in the suite's order."""
+    return [(domain, task) for domain, tasks in DMC_TASKS.items() for task in tasks]
 
 
 def check_task(domain: str, task: str) -> None:

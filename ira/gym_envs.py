@@ -24,6 +24,7 @@ Semantics (the same `Step` as the dm_control envs; WORKSPACE.md, "Gymnasium task
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
@@ -35,26 +36,28 @@ PAPER_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid", "Reacher"
                "InvertedPendulum", "InvertedDoublePendulum")
 
 
-def _registry() -> dict:
-    import gymnasium
-
-    return gymnasium.envs.registry
+# Gymnasium's MuJoCo tasks that build on the installed `mujoco` (v4 and v5; gymnasium 1.4.0,
+# requirements.lock), so that checking a config's task (configlib.validate) imports neither
+# Gymnasium nor MuJoCo; tests/test_gym_envs.py checks it against the installed registry.
+GYM_TASKS: dict[str, tuple[str, ...]] = {
+    domain: ("v4", "v5") for domain in (
+        "Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup",
+        "InvertedDoublePendulum", "InvertedPendulum", "Pusher", "Reacher", "Swimmer",
+        "Walker2d")
+}
 
 
 def known_tasks() -> list[str]:
     """Ids of Gymnasium's MuJoCo tasks that build on the installed `mujoco` (v4 and v5)."""
-    return sorted(i for i, spec in _registry().items()
-                  if isinstance(spec.entry_point, str) and ".mujoco." in spec.entry_point
-                  and spec.version is not None and spec.version >= 4)
+    return sorted(f"{domain}-{v}" for domain, versions in GYM_TASKS.items() for v in versions)
 
 
 def check_task(domain: str, task: str) -> None:
-    """`<domain>-<task>` names a Gymnasium MuJoCo task (e.g. HalfCheetah and v5)."""
-    try:
-        import gymnasium  # noqa: F401
-    except ImportError:
+    """`<domain>-<task>` names a Gymnasium MuJoCo task (e.g. HalfCheetah and v5); finds
+    gymnasium without importing it."""
+    if importlib.util.find_spec("gymnasium") is None:
         raise UnknownTaskError("env.suite=gym needs gymnasium, which is not installed: "
-                               "./run installs requirements.txt (gymnasium[mujoco])") from None
+                               "./run installs requirements.txt (gymnasium[mujoco])")
     tasks = known_tasks()
     if f"{domain}-{task}" in tasks:
         return

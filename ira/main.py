@@ -247,6 +247,7 @@ def _main(trainer_box: list) -> None:
     notices: list[str] = []
     try:
         config = configlib.resolve(loaded, device=device.type, notices=notices)
+        config = configlib.build_native(config, loaded, device.type, notices)  # the kernel
     except configlib.ConfigError as e:
         _fail(str(e))
     for line in notices:

@@ -19,6 +19,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -122,6 +123,33 @@ def _compile(source: Path, flags: list[str], out: Path, what: str, instead: str)
                                f"{proc.stderr.strip()}\nfix the compiler setup or set {instead}")
 
 
+def _flag_sets(arch: Sequence[str] | None) -> tuple[list[str], ...]:
+    """The flags load() tries in order: -march=native, then the portable build (arch None)."""
+    return ([*BASE_FLAGS, "-march=native"], list(BASE_FLAGS)) if arch is None \
+        else ([*BASE_FLAGS, *arch],)
+
+
+def _target(cache: Path, prefix: str, text: bytes, flags: list[str]) -> Path:
+    """Where the build of source `text` with `flags` for this CPU lives in `cache`."""
+    key = hashlib.sha256(b"\0".join(
+        [text, " ".join(flags).encode(), _cpu_signature().encode()])).hexdigest()[:20]
+    return cache / f"{prefix}-{key}.so"
+
+
+def buildable(source: Path, prefix: str) -> bool:
+    """Whether load(source, prefix) can do without a compiler or has one: a build of this
+    source for this CPU is cached where it would be loaded from, or gcc is on PATH. Cheap
+    (no compiling, no loading): how the config's agent.backend=auto is settled; the build
+    itself (and any error of it) comes when the run starts."""
+    if prefix in _loaded:
+        return True
+    text, cache = source.read_bytes(), cache_dir()
+    if _trusted(cache) and any(
+            _trusted(t) for t in (_target(cache, prefix, text, f) for f in _flag_sets(None))):
+        return True
+    return shutil.which("gcc") is not None
+
+
 def load(source: Path, prefix: str, abi: int, what: str, instead: str,
          arch: Sequence[str] | None = None) -> ctypes.CDLL:
     """Compiles `source` (once per source/flags/CPU, cached on disk) and loads it.
@@ -134,8 +162,7 @@ def load(source: Path, prefix: str, abi: int, what: str, instead: str,
     Raises CompilerNotFound if gcc is needed and missing, NativeBuildError otherwise.
     """
     name = prefix if arch is None else f"{prefix}[{' '.join(arch)}]"
-    flag_sets = ([*BASE_FLAGS, "-march=native"], list(BASE_FLAGS)) if arch is None \
-        else ([*BASE_FLAGS, *arch],)
+    flag_sets = _flag_sets(arch)
     with _lock:
         if name in _loaded:
             return _loaded[name]
@@ -143,14 +170,12 @@ def load(source: Path, prefix: str, abi: int, what: str, instead: str,
         cache = cache_dir()
         last_error: Exception | None = None
         for flags in flag_sets:
-            key = hashlib.sha256(b"\0".join(
-                [text, " ".join(flags).encode(), _cpu_signature().encode()])).hexdigest()[:20]
-            target = cache / f"{prefix}-{key}.so"
+            target = _target(cache, prefix, text, flags)
             if target.exists() and not (_trusted(target) and _trusted(cache)):
                 cache = _private_dir()  # someone else could have written it: build our own
-                target = cache / f"{prefix}-{key}.so"
+                target = _target(cache, prefix, text, flags)
             if not target.exists():
-                fd, tmp = tempfile.mkstemp(prefix=f".{prefix}-{key}-", suffix=".so", dir=cache)
+                fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}-", suffix=".so", dir=cache)
                 os.close(fd)
                 try:
                     _compile(source, flags, Path(tmp), what, instead)

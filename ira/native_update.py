@@ -33,9 +33,9 @@ too, and the same tensors (flat parameters, the three Adam states, log alpha) ar
 place, so SAC's checkpoints do not know the backend either (tests/test_native_sac.py).
 
 Only for what the kernel implements: the CPU; TD3, DDPG, IRA (RDE or no representation
-term), IRA on DDPG, NNTD3, PEER, ALH's TD3 part, SAC and MBPO's SAC; MLPs with 1 to 7 hidden
-layers. InfoNCE (IRA(CL)) is refused at start-up (`unsupported`), never run on the other
-backend silently.
+term), IRA on DDPG, NNTD3, PEER (its feature term as RDE_PEER), ALH's TD3 part, SAC and
+MBPO's SAC; MLPs with 1 to 7 hidden layers. InfoNCE (IRA(CL)) is the one term it refuses, at
+start-up (configlib, `unsupported`), never run on the other backend silently.
 
 The seam: `_Net` and `_Call` mirror the kernel's `upd_net` and `upd_call` with ctypes, and
 the switch codes (RDE_*, GAG_SCALE_*), the metric slots (M_*) and the parts (PART_*) are
@@ -47,13 +47,16 @@ mismatched kernel is a one-line error, never a crash or a silently wrong update.
 from __future__ import annotations
 
 import ctypes
+import importlib.util
 import os
 import time
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from ira import native
+
+if TYPE_CHECKING:
+    import torch  # imported where used: settling a config asks this module without torch
 
 _SOURCE = Path(__file__).with_name("_update.c")
 _ABI = 8  # must match UPD_ABI in _update.c
@@ -139,7 +142,15 @@ def _ptr(t: torch.Tensor):
     return ctypes.cast(t.data_ptr(), _P)
 
 
-_LIB_DIR = Path(torch.__file__).parent / "lib"
+# PyTorch's libraries, found without importing torch (configlib settles agent.precision
+# with bf16_unsupported before anything needs torch itself)
+_LIB_DIR = Path(importlib.util.find_spec("torch").origin).parent / "lib"
+
+
+def _torch_version() -> str:
+    import torch
+
+    return torch.__version__
 
 
 def _torch_symbol(name: str) -> int | None:
@@ -159,7 +170,7 @@ def _sgemm_address() -> int:
     address = _torch_symbol("sgemm_")
     if address is None:
         raise native.NativeBuildError(
-            f"this PyTorch build ({torch.__version__}) exports no BLAS sgemm_ from {_LIB_DIR}: "
+            f"this PyTorch build ({_torch_version()}) exports no BLAS sgemm_ from {_LIB_DIR}: "
             "set --config.agent.backend=torch")
     return address
 
@@ -190,7 +201,7 @@ def bf16_unsupported(emulate: bool = False) -> str | None:
                 "--config.agent.bf16_emulate=True)")
     if _torch_symbol("cblas_gemm_bf16bf16f32") is None:
         return (f"agent.precision=bf16 needs MKL's cblas_gemm_bf16bf16f32, which this PyTorch "
-                f"build ({torch.__version__}) does not export from {_LIB_DIR}: set "
+                f"build ({_torch_version()}) does not export from {_LIB_DIR}: set "
                 "--config.agent.precision=fp32")
     return None
 
@@ -206,6 +217,12 @@ def amx_available(lib: ctypes.CDLL | None = None) -> bool:
 def load() -> ctypes.CDLL:
     """The kernel, built on first use (native.load; raises native.NativeBuildError)."""
     return _load()
+
+
+def buildable() -> bool:
+    """Whether load() has what it needs, without building or loading anything: a cached
+    build for this CPU, or gcc (native.buildable; how configlib settles agent.backend=auto)."""
+    return native.buildable(_SOURCE, "upd")
 
 
 def _load() -> ctypes.CDLL:
@@ -337,6 +354,8 @@ class NativeUpdate:
         if precision == "bf16" and (why := bf16_unsupported(emulate)) is not None:
             raise native.NativeBuildError(why)
         self.agent = agent
+        import torch
+
         self.precision = precision
         self.sac = _is_sac(agent)  # SAC's update (upd_sac_update), else the TD3 family's
         self.lib = _load()
@@ -454,6 +473,8 @@ class NativeUpdate:
     @staticmethod
     def _check(t: torch.Tensor) -> torch.Tensor:
         """t as contiguous float32 (a copy only if it is not already)."""
+        import torch
+
         if t.dtype != torch.float32 or not t.is_contiguous():
             t = t.float().contiguous()
         return t
@@ -480,6 +501,8 @@ class NativeUpdate:
 
     def start_trace(self, capacity: int = 512) -> None:
         """Records the shape and precision of every matrix product from now on."""
+        import torch
+
         self._trace = torch.zeros(1 + 6 * capacity, dtype=torch.int32)
         self.net.trace, self.net.trace_cap = self._trace.data_ptr(), capacity
 
@@ -497,6 +520,8 @@ class NativeUpdate:
                      reps: int) -> float:
         """Seconds per product C[m, n] = op(A)[m, k] op(B)[k, n] (a trace entry) on random
         operands, through the kernel's own BLAS call, in bf16 or fp32 (tools/bench.py)."""
+        import torch
+
         dtype = torch.bfloat16 if bf16 else torch.float32
         a = torch.randn(k * m, dtype=dtype)
         b = torch.randn(k * n, dtype=dtype)

@@ -173,3 +173,84 @@ def test_a_k_whose_ranking_cannot_fit_is_refused_with_its_estimate(monkeypatch):
         configlib.resolve(c)
     c.ira.k = 1000  # 0.98 GiB: runs (slowly)
     configlib.resolve(c)
+
+
+RESOLVE_ONLY = r"""
+import sys
+from ira import native
+calls = []
+native._compile = lambda *a, **k: calls.append(("compile", str(a[0])))  # recorded, not run
+native.load = lambda *a, **k: calls.append(("load", str(a[0])))
+from configs import cheetah
+from configs.gym import halfcheetah
+from ira import algorithms, configlib
+
+configs = [cheetah.get_config(name) for name in algorithms.ALGORITHMS]
+configs += [halfcheetah.get_config(name) for name in ("td3", "sac", "mbpo", "ppo")]
+explicit = cheetah.get_config("td3")
+explicit.agent.backend, explicit.agent.precision = "native", "fp32"
+configs.append(explicit)
+for c in configs:
+    r = configlib.resolve(c)
+    print(r.algorithm, r.env.suite, r.agent.backend, r.agent.precision)
+print("calls", calls, "loaded", sorted(native._loaded))
+heavy = ("dm_control", "mujoco", "gymnasium", "torch")
+print("imported", sorted({m.split(".")[0] for m in sys.modules} & set(heavy)))
+"""
+
+
+def test_resolving_a_config_neither_builds_the_kernel_nor_imports_the_simulators(tmp_path):
+    """configlib.resolve settles agent.backend=auto from a cached build or gcc on PATH
+    (native_update.buildable) and checks tasks against envs.DMC_TASKS and
+    gym_envs.GYM_TASKS: resolving configs/cheetah.py for every algorithm and Gymnasium's
+    HalfCheetah, with an empty kernel cache, neither compiles nor loads a kernel and imports
+    none of dm_control, MuJoCo, Gymnasium and torch; the build comes at the run's start
+    (configlib.build_native)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from ira import algorithms
+
+    from .helpers import ROOT
+
+    assert shutil.which("gcc"), "this test needs gcc on PATH (auto then settles to native)"
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "MUJOCO_GL": "disable"}
+    p = subprocess.run([sys.executable, "-c", RESOLVE_ONLY], cwd=ROOT, capture_output=True,
+                       text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.splitlines()
+    resolved = [ln.split() for ln in lines[:-2]]
+    assert [r[0] for r in resolved] == [*algorithms.ALGORITHMS, "td3", "sac", "mbpo", "ppo", "td3"]
+    backends = {(name, suite): backend for name, suite, backend, _ in resolved}
+    for name, spec in algorithms.ALGORITHMS.items():  # auto settled without building
+        native_kernel = algorithms.LEARNERS[spec.learner].native is not None
+        assert backends[name, "dmc"] == ("native" if native_kernel else "torch"), resolved
+    assert backends["td3", "gym"] == "native" and resolved[-1][2:] == ["native", "fp32"]
+    assert lines[-2] == "calls [] loaded []", lines[-2]
+    assert lines[-1] == "imported []", lines[-1]
+    assert not list((tmp_path / "cache").rglob("*.so"))
+
+
+def test_a_failing_build_at_the_start_falls_back_to_torch_only_under_auto(monkeypatch):
+    from ira import native, native_update
+
+    def fail():
+        raise native.NativeBuildError("compiling the native update failed (gcc ...):\nerr")
+
+    monkeypatch.setattr(native_update, "load", fail)
+    raw = tiny_config("td3", **{"agent.backend": "auto", "agent.precision": "auto"})
+    monkeypatch.setattr(native_update, "buildable", lambda: True)
+    resolved = configlib.resolve(raw)
+    assert resolved.agent.backend == "native"
+    notices = []
+    started = configlib.build_native(resolved, raw, "cpu", notices)
+    assert (started.agent.backend, started.agent.precision) == ("torch", "fp32")
+    assert notices == ["notice: compiling the native update failed (gcc ...), so the update "
+                       "runs in PyTorch (1.4-2.3x slower than the native one): install gcc, "
+                       "or set --config.agent.backend=torch to choose this without the notice"]
+    explicit = tiny_config("td3", **{"agent.backend": "native"})
+    resolved = configlib.resolve(explicit)
+    assert configlib.build_native(resolved, explicit, "cpu", notices) is resolved  # fails later
+    assert len(notices) == 1

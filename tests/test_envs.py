@@ -80,3 +80,13 @@ def test_unknown_task_messages_name_the_fix():
         check_task("cheeta", "run")
     with pytest.raises(UnknownTaskError, match="set --config.env.task to one of .*run"):
         check_task("cheetah", "walk")
+
+
+def test_the_task_list_is_the_installed_suites():
+    """envs.DMC_TASKS (what config validation checks without importing dm_control) is the
+    installed dm_control's suite.ALL_TASKS, in its order."""
+    from dm_control import suite
+
+    from ira import envs
+
+    assert envs.known_tasks() == list(suite.ALL_TASKS)

@@ -111,6 +111,19 @@ def test_unknown_gym_tasks_get_one_line_naming_the_fix():
     assert terminates("Hopper") and not terminates("HalfCheetah")
 
 
+def test_the_task_list_is_the_installed_registrys():
+    """gym_envs.GYM_TASKS (what config validation checks without importing Gymnasium) is the
+    installed registry's MuJoCo tasks of version 4 and up."""
+    import gymnasium
+
+    from ira import gym_envs
+
+    installed = sorted(i for i, spec in gymnasium.envs.registry.items()
+                       if isinstance(spec.entry_point, str) and ".mujoco." in spec.entry_point
+                       and spec.version is not None and spec.version >= 4)
+    assert gym_envs.known_tasks() == installed
+
+
 def test_every_paper_task_has_a_config_with_the_papers_protocol():
     import importlib
 
