@@ -12,8 +12,9 @@ file a first line, any other file a `<file>.stamp.json` beside it. The scripts s
 their own (`python tools/bench.py ...`), unstamped. One-off probes and their logs are in
 `bench/archive/<topic>/` (`bench/archive/README.md`), outside the suite.
 
-`bench/` has no `__init__.py` on purpose: the probes' `import bench` means `tools/bench.py`
-(a module on the path wins over a namespace package), and `-m bench` works all the same.
+`bench/` has no `__init__.py`: a namespace package (installed with the project,
+pyproject.toml), so `-m bench` and `from bench.bf16_equivalence import load` work; the probes
+import `tools/bench.py` as `from tools import bench`.
 """
 
 from __future__ import annotations

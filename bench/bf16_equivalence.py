@@ -31,7 +31,6 @@ import torch
 from ml_collections import config_dict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 from ira import configlib, losses  # noqa: E402
 from ira import native_update as nu  # noqa: E402
 from ira.agent import Agent  # noqa: E402

@@ -13,17 +13,14 @@ interleaved rounds, median per product. Row-major C[M, N] = op(A) op(B) as in `m
 import argparse
 import ctypes
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-import bench  # noqa: E402
 from ira import native_update as nu  # noqa: E402
+from tools import bench  # noqa: E402
 
 LIB = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
 SGEMM, BGEMM = LIB.sgemm_, LIB.cblas_gemm_bf16bf16f32

@@ -23,7 +23,6 @@ CASES = [("td3", {"policy_delay": 2}, None), ("ira", {}, None),
          ("ddpg", {}, None), ("peer", {}, None)]
 SNIPPET = r"""
 import sys, torch
-sys.path.insert(0, sys.argv[1])
 from tests.test_native_update import config, make_agent, batches
 torch.set_num_threads(1)
 out = {}

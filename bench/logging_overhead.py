@@ -33,7 +33,6 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 
 def child(mode: str, workdir: str, num_steps: int, start_steps: int, threads: int,

@@ -20,23 +20,18 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import time
 
 import torch
 from ml_collections import config_dict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench_retrieval  # noqa: E402
-
-import bench  # noqa: E402
 from ira import configlib  # noqa: E402
 from ira.agent import Agent  # noqa: E402
 from ira.buffers import ActionBuffer, ReplayBuffer  # noqa: E402
 from ira.loop import build_index  # noqa: E402
 from ira.retrieval import KNNIndex  # noqa: E402
+from tools import bench, bench_retrieval  # noqa: E402
 
 B = 256
 

@@ -4,6 +4,11 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+# ... and the scripts the tests start (tools/*.py, `-c` snippets) import this checkout too,
+# not the one the shared .venv's editable install points at (./run does the same)
+if os.environ.get("PYTHONPATH", "").split(os.pathsep)[0] != ROOT:
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        p for p in (ROOT, os.environ.get("PYTHONPATH")) if p)
 
 # One thread per process, the tests' subprocesses included: the suite runs two workers on
 # two cores (pytest-xdist), and a second torch thread beside a busy core makes small products

@@ -36,7 +36,6 @@ import time
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 import ira  # noqa: E402,F401
 from configs import base  # noqa: E402
@@ -328,8 +327,7 @@ def main() -> None:
               "load": os.getloadavg(), "rows": rows,
               "floors_bf16": {f"{t} {k}": v for (t, k), v in floors_bf16.items()}}
     if a.retrieval:
-        sys.path.insert(0, os.path.join(ROOT, "tools"))
-        import bench_retrieval
+        from tools import bench_retrieval
 
         result["retrieval"] = bench_retrieval.run()
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)

@@ -19,7 +19,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 _CHILD = r"""
 import json, resource, sys, time
-sys.path.insert(0, sys.argv[1])
 import torch
 import ira
 from ira.buffers import ActionBuffer, ReplayBuffer
@@ -57,7 +56,8 @@ def main() -> None:
     rows = []
     for kind, n, obs, act in CASES:
         out = subprocess.run([sys.executable, "-c", _CHILD, ROOT, kind, str(n), str(obs),
-                              str(act)], capture_output=True, text=True, check=True)
+                              str(act)], capture_output=True, text=True, check=True,
+                             cwd=ROOT)  # `-c` imports from the working directory first
         row = json.loads(out.stdout.strip().splitlines()[-1])
         row["added_gib"] = row["peak_rss_after_gib"] - row["peak_rss_before_gib"]
         rows.append(row)

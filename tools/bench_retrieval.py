@@ -32,8 +32,6 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from ira import retrieval  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
 from ira.retrieval import KNNIndex  # noqa: E402

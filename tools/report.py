@@ -57,15 +57,9 @@ import warnings
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
 from ira import metric_keys as mk  # noqa: E402
 from ira.runinfo import read_jsonl  # noqa: E402
 from tools import gym_table  # noqa: E402
-
-TOOLS = os.path.dirname(os.path.abspath(__file__))
-if TOOLS not in sys.path:  # tools/manifest.py, also when this file is imported
-    sys.path.insert(0, TOOLS)
 
 ANCHORS = [os.path.join(ROOT, "results", "anchors", name)
            for name in ("dmc_published.csv", "td3_informal.csv", "ppo_published.csv")]
@@ -116,7 +110,7 @@ def find_runs(roots: list[str], max_frames: int | None = None,
     appended to `skipped` as (path, frames reached))."""
     specs: list[tuple[str, str | None]] = []
     if manifest is not None:
-        from manifest import read_manifest  # tools/manifest.py, beside this file
+        from tools.manifest import read_manifest
         specs += [(e.path, e.method) for e in read_manifest(manifest)]
     for root in roots:
         if not os.path.isdir(root):

@@ -51,8 +51,6 @@ import urllib.request
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
 
 # The Evaluation tab's 3D view (ira/sinks/rerun_sink.py, `blueprint`): its background and its
 # grid's colour (drawn with alpha, so on screen a blend of the two).

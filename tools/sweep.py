@@ -40,8 +40,6 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
 from ira.runinfo import read_jsonl  # noqa: E402
 from tools import sweep_backends as backends  # noqa: E402
 

@@ -1,10 +1,9 @@
-import sys
 
 import numpy as np
 
-sys.path.insert(0, ".")
 import ira  # noqa
 from ira.envs import DMCEnv
+
 for dom, task in (("cheetah", "run"), ("walker", "walk")):
     env = DMCEnv(dom, task, 10_000, 2)
     rng = np.random.default_rng(0)

@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import json
 import statistics
-import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent.parent / "tools"))
-from manifest import read_manifest  # noqa: E402
+from tools.manifest import read_manifest  # noqa: E402
 
 TASK = "walker-walk"
 # (cell, label, seeds or None for all): ira-fp32 is the study's seeds 0-2 (the cell `ira`)

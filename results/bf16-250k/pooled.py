@@ -16,15 +16,13 @@ from __future__ import annotations
 
 import json
 import statistics
-import sys
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
 STUDY = Path(__file__).resolve().parent
-sys.path.insert(0, str(STUDY.parent.parent / "tools"))
-from manifest import read_manifest  # noqa: E402
+from tools.manifest import read_manifest  # noqa: E402
 
 TASK = "walker-walk"
 FP32 = [("ira", None, "Intel, the study (seeds 0-1 at 2aff51b, seed 2 at d2dbbec)"),

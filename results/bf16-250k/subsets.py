@@ -13,14 +13,12 @@ evaluations), mean +- np.std (ddof = 0, as report.py) over the subset's seeds, e
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 STUDY = Path(__file__).resolve().parent
-sys.path.insert(0, str(STUDY.parent.parent / "tools"))
-from manifest import read_manifest  # noqa: E402
+from tools.manifest import read_manifest  # noqa: E402
 
 SUBSETS = [  # (task, method, seeds, label)
     ("cheetah-run", "td3-fp32", range(0, 3), "TD3 native fp32, seeds 0-2"),

@@ -18,14 +18,11 @@ One snapshot per run (the checkpoint at the run's end): a correlate, not a cause
 import argparse
 import json
 import os
-import sys
 
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.join(ROOT, "bench"))
-sys.path.insert(0, ROOT)
-from bf16_equivalence import load  # noqa: E402
+from bench.bf16_equivalence import load  # noqa: E402
 
 
 def probe(workdir: str, states: int) -> dict:

@@ -20,8 +20,7 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(HERE)), "tools"))
-from manifest import read_manifest  # noqa: E402
+from tools.manifest import read_manifest  # noqa: E402
 
 TASK = "cheetah-run"
 FRAMES = 250_000

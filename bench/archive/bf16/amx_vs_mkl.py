@@ -12,15 +12,12 @@ them to the accumulation bound only). 1 torch thread.
 """
 
 import os
-import sys
 
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench  # noqa: E402
 from ira import native_update as nu  # noqa: E402
+from tools import bench  # noqa: E402
 
 
 def run(task: str, kind: str, amx: bool) -> list[torch.Tensor]:

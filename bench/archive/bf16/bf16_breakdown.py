@@ -17,16 +17,13 @@ Minimum over rounds (the machine is shared; the minimum is the least disturbed).
 import argparse
 import ctypes
 import os
-import sys
 import time
 
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench  # noqa: E402
 from ira import native_update as nu  # noqa: E402
+from tools import bench  # noqa: E402
 
 
 def measure(kind: str, obs: int, act: int, rounds: int) -> dict[str, float]:

@@ -27,14 +27,12 @@ import time
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "tools"))
 
-from bench import build  # noqa: E402  (tools/bench.py)
 from configs import base  # noqa: E402
 from ira import configlib  # noqa: E402
 from ira.alh import ALHAgent  # noqa: E402
 from ira.buffers import Batch  # noqa: E402
+from tools.bench import build  # noqa: E402  (tools/bench.py)
 
 SIZES = {"cheetah": (17, 6), "humanoid": (67, 21)}
 B = 256

@@ -41,7 +41,6 @@ import numpy as np
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, ROOT)
 
 import ira  # noqa: E402,F401
 from configs import cheetah  # noqa: E402

@@ -19,13 +19,11 @@ import time
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "tools"))
 
-from bench import random_replay  # noqa: E402  (tools/bench.py)
 from configs import base  # noqa: E402
 from ira import configlib  # noqa: E402
 from ira.agent import Agent  # noqa: E402
+from tools.bench import random_replay  # noqa: E402  (tools/bench.py)
 
 OBS, ACT, B = 17, 6, 256
 

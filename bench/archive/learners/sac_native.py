@@ -26,7 +26,6 @@ import time
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, ROOT)
 
 from configs import base  # noqa: E402
 from ira import configlib  # noqa: E402

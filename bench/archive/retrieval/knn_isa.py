@@ -19,13 +19,11 @@ import argparse
 import importlib.util
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from ira import retrieval, runinfo  # noqa: E402
 from ira.buffers import ActionBuffer  # noqa: E402
 from ira.native_update import cpu_flags  # noqa: E402

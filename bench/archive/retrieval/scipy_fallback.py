@@ -7,10 +7,7 @@ the scipy path's 2048-insert tail cycles. Prints ms per update.
 """
 
 import argparse
-import sys
 import time
-
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402

@@ -8,14 +8,11 @@ interleaved in 10 rounds of 100, and prints the medians. Used to decide whether 
 the update is worth its start-up time and recompilations (bench/README.md).
 """
 
-import os
 import statistics
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..")))
 from ira.networks import EnsembleCritic, flat_grad  # noqa: E402
 
 

@@ -13,15 +13,12 @@ the floor for everything else (bias, ReLU and its mask, loss, Adam, Polyak, gath
 import argparse
 import os
 import statistics
-import sys
 import time
 
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench  # noqa: E402
+from tools import bench  # noqa: E402
 
 B, H, K = 256, 256, 10
 SIZES = {"cheetah": (17, 6), "humanoid": (67, 21)}

@@ -11,15 +11,12 @@ and an IRA update. Prints medians in ms.
 
 import os
 import statistics
-import sys
 import time
 
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench  # noqa: E402
+from tools import bench  # noqa: E402
 
 
 def main() -> None:

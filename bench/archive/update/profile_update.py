@@ -14,9 +14,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-sys.path.insert(0, os.path.join(ROOT, "tools"))
-sys.path.insert(0, ROOT)
-import bench  # noqa: E402
+from tools import bench  # noqa: E402
 
 
 def main() -> None:
