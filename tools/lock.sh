@@ -5,8 +5,10 @@
 # `.ci/run` checks that the environment it built equals the lock (tools/lock.sh --check).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-freeze() {  # the environment's packages, pinned, as the lock lists them (torch's +cpu dropped)
-  "$1" -m pip freeze --disable-pip-version-check | sed -E 's/^(torch==[^+]+)\+.*/\1/' | sort -f
+freeze() {  # the environment's packages, pinned, as the lock lists them (torch's +cpu dropped;
+  # not the project itself, which ./run installs editable from pyproject.toml)
+  "$1" -m pip freeze --disable-pip-version-check --exclude-editable \
+    | sed -E 's/^(torch==[^+]+)\+.*/\1/' | sort -f
 }
 reqs=(-r requirements.txt)
 [ -f requirements-cluster.txt ] && reqs+=(-r requirements-cluster.txt)
