@@ -12,16 +12,11 @@ Conventions (see WORKSPACE.md):
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Protocol
-
 import numpy as np
 
+from ira.env_api import Env, Step, UnknownTaskError  # noqa: F401 (re-exported: envs.Step, ...)
+
 SUITES = ("dmc", "gym")
-
-
-class UnknownTaskError(ValueError):
-    """The (domain, task) pair is not a task of the chosen suite."""
 
 
 def check(suite: str, domain: str, task: str) -> None:
@@ -91,48 +86,6 @@ def check_task(domain: str, task: str) -> None:
     raise UnknownTaskError(
         f"unknown task {task!r} for domain {domain!r}: set --config.env.task to one of "
         f"{', '.join(choices)}")
-
-
-@dataclasses.dataclass(frozen=True)
-class Step:
-    """What one policy step returns.
-
-    obs: [obs_dim] float32; reward: summed over the repeated frames; discount: 0.0 at a
-    termination, else 1.0; last: the episode ended (termination or time limit);
-    frames: simulator frames consumed by this step.
-    """
-
-    obs: np.ndarray
-    reward: float
-    discount: float
-    last: bool
-    frames: int
-
-
-class Env(Protocol):
-    """What the training loop, the evaluation and the sinks use of an environment."""
-
-    domain: str
-    task: str
-    action_repeat: int
-    obs_dim: int
-    act_dim: int
-
-    def reset(self) -> np.ndarray: ...  # [obs_dim] float32
-    def step(self, action: np.ndarray) -> Step: ...  # action [act_dim] in [-1, 1]
-    def rng_state(self) -> Any: ...  # the task RNG's state, plain data (checkpoints)
-    def set_rng_state(self, plain: Any) -> None: ...
-    def render(self, height: int, width: int, camera_id: int | str = 0) -> np.ndarray: ...
-    def close(self) -> None: ...
-
-    @property
-    def physics(self) -> Any: ...  # .model (MjModel) and .data (MjData), for the sinks
-
-    @property
-    def episode_steps(self) -> int | None: ...  # policy steps per episode at most
-
-    @property
-    def control_timestep(self) -> float: ...  # simulated seconds per frame
 
 
 class DMCEnv:

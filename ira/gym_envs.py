@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from ira.envs import Step, UnknownTaskError
+from ira.env_api import Step, UnknownTaskError
 
 # The paper's eight tasks, in its Table's order.
 PAPER_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid", "Reacher",
