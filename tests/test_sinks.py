@@ -4,6 +4,7 @@ import copy
 import glob
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -236,7 +237,7 @@ def test_blueprint_opens_on_the_whole_run(run):
                      "Critic: Q1's last hidden layer at (s, pi(s))"}
     assert not names & {"ALH: hypothesis model", "MBPO: rollouts",
                         "Policy: entropy and temperature"}
-    assert len(plots) == 8 + 3 + 4
+    assert len(plots) == 9 + 3 + 4
     episode_frames = EPISODE * capture.episodes[0][1].frames_per_step
     for p in plots:
         scoped = comps[p]["ViewBlueprint:display_name"][0] in {"Reward", "Q vs MC return",
@@ -257,6 +258,110 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert np.linalg.norm(position - target) == pytest.approx(framing.eye_distance(focus))
     logs = {comps[p]["ViewBlueprint:space_origin"][0] for p, k in kind.items() if k == "TextLog"}
     assert logs == {"/log", "/probes/log"}
+
+
+
+def series_names(paths):
+    """entity path -> the legend names of its series (its static SeriesLines)."""
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for path in paths:
+        for chunk in RrdReader(path).stream().to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            if chunk.is_static and "SeriesLines:names" in d:
+                out[chunk.entity_path] = d["SeriesLines:names"][-1]
+    return out
+
+
+def scalar_range(paths, entity):
+    """(min, max) over every value a scalar entity holds in the segment files."""
+    from rerun.chunk import RrdReader
+
+    values = []
+    for path in paths:
+        for chunk in RrdReader(path).stream().to_chunks():
+            if chunk.entity_path == entity and not chunk.is_static:
+                d = chunk.to_record_batch().to_pydict()
+                values += [v for row in d["Scalars:scalars"] for v in row]
+    return min(values), max(values)
+
+
+# The legend placement chosen per plot (rerun_sink.TRAINING / EVALUATION): the corner the
+# plot's data leave free, None where the plot's one series needs no legend.
+LEGEND_CORNERS = {
+    "Returns": "LeftTop", "Q means": "LeftTop", "Q - MC return (evaluation)": "LeftTop",
+    "Critic loss = TD + RDE": "LeftTop", "Actor loss = -Q + GAG": "LeftBottom",
+    "Critic: Q1's last hidden layer at (s, pi(s))": "RightTop",
+    "GAG against the policy gradient": "RightTop",
+    "Cosine of GAG's pull and Q ascent (median)": None, "mu and retrieval": "LeftTop",
+    "Reward": None, "Q vs MC return": "RightTop", "Action a0": None,
+}
+
+
+def test_legends_leave_the_data_free(run):
+    """Rerun 0.41 draws a legend inside a corner of the data area (PlotLegend: corner,
+    visible; nothing outside the plot), so each legend of IRA's default layout is placed
+    where the data are not: the corner per plot (LEGEND_CORNERS); no legend for one series;
+    short names; the episode-scoped plots' legends on the right, the half of their window
+    past the time cursor, which follows the latest data (nothing lies past it); and the
+    bounded quantities on an axis whose band above their bounds holds the legend, with
+    every logged value inside the bounds."""
+    from ira.sinks import rerun_sink
+
+    workdir, _, _ = run
+    segs = [p for _, p in segments(workdir)]
+    comps = {}
+    for path, c in blueprint_rows(segs[0]):
+        comps.setdefault(path, {}).update(c)
+    queries = {p.rsplit("/", 1)[0]: c["ViewContents:query"] for p, c in comps.items()
+               if "ViewContents:query" in c}
+    names = series_names(segs)
+    plots = {c["ViewBlueprint:display_name"][0]: p for p, c in comps.items()
+             if c.get("ViewBlueprint:class_identifier") == ["TimeSeries"]
+             and not re.match(r"p\d+: ", c["ViewBlueprint:display_name"][0])}  # probes: none
+    assert set(plots) == set(LEGEND_CORNERS)
+    declared = {p.title(frozenset({"ira", "td3", "retrieval", "best_of_k", "rde"})): p
+                for p in rerun_sink.TRAINING + rerun_sink.EVALUATION}
+    corners = {1: "LeftTop", 2: "RightTop", 3: "LeftBottom", 4: "RightBottom"}  # Corner2D
+    for title, view in plots.items():
+        legend = comps[f"{view}/PlotLegend"]
+        shown = [e for e in names if query_matches(queries[view], e)]
+        labels = [n for e in shown for n in names[e]]
+        assert shown, title
+        if LEGEND_CORNERS[title] is None:
+            assert legend["PlotLegend:visible"] == [False], title
+            assert len(labels) == 1, (title, labels)  # the title names the one series
+            continue
+        assert legend["PlotLegend:visible"] == [True], title
+        assert corners[legend["PlotLegend:corner"][0]] == LEGEND_CORNERS[title], title
+        plot = declared.get(title)
+        assert len(labels) > 1 or (plot is not None and (len(plot.series) > 1 or plot.extra)), \
+            (title, labels)  # a legend only where a plot can hold several series
+        if plot is not None:  # the names given (a glob's further series keep their own)
+            for _, label in plot.series:
+                assert len(label) <= rerun_sink.LABEL_MAX, (title, label)
+        if title in ("Reward", "Q vs MC return") or title.startswith("Action"):
+            assert LEGEND_CORNERS[title].startswith("Right")
+    # The time cursor follows the latest data, and the scoped plots' windows reach one
+    # episode past it: nothing is drawn right of the cursor, where their legends are.
+    assert comps["/time_panel"]["TimePanelBlueprint:play_state"] == [3]
+    # Bounded quantities: the y axis spans the bounds and, above them, the legend's rows.
+    for title, view in plots.items():
+        plot = declared.get(title)
+        if plot is None or plot.bounds is None:
+            continue
+        lo, hi = plot.bounds
+        bottom, top = comps[f"{view}/ScalarAxis"]["ScalarAxis:range"][0]
+        assert bottom < lo and top > hi, title
+        rows = 0 if plot.legend is None else len(plot.series)
+        assert (top - hi) / (top - bottom) >= rows * rerun_sink.LEGEND_BAND - 1e-9, title
+        for path, _ in plot.series:
+            vmin, vmax = scalar_range(segs, f"/{path}")
+            assert lo <= vmin and vmax <= hi, (title, path, vmin, vmax)
+    # Only bounded quantities get a fixed axis: the others fit their data.
+    fixed = {t for t, v in plots.items() if f"{v}/ScalarAxis" in comps}
+    assert fixed == {t for t, p in declared.items() if p.bounds is not None and t in plots}
 
 
 def default_views(path):

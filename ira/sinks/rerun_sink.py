@@ -77,16 +77,25 @@ EPISODE = "eval/episode_0"  # the recorded episode the Evaluation tab shows
 @dataclasses.dataclass(frozen=True)
 class Plot:
     """One time-series view: its series (entity path, legend name) in colour order, a glob
-    of further entities (coloured after them as they appear), the legend's corner, the
-    run tags (`Layout`) of the runs that log its metrics (empty: every run), and titles for
-    runs with a given tag (the first that matches; `name` otherwise)."""
+    of further entities (coloured after them as they appear), the legend's corner (None:
+    no legend, the title names the one series), the bounds of a quantity that cannot leave
+    them (a share, a cosine: the y axis then spans them with a band above for the legend,
+    `y_range`), the run tags (`Layout`) of the runs that log its metrics (empty: every run),
+    and titles for runs with a given tag (the first that matches; `name` otherwise).
+
+    Rerun 0.41's blueprint places a legend only in one of the plot's four corners, inside
+    the data area (`rrb.PlotLegend(corner, visible)`), so legends are kept off the data by
+    short names (`LABEL_MAX`), the corner that the quantity's course leaves free (curves
+    that rise from a zero-initialised start: the top left) and, for bounded quantities, an
+    axis with room above the bounds."""
 
     name: str
     series: tuple[tuple[str, str], ...]
     extra: str | None = None
-    legend: str = "LeftTop"
+    legend: str | None = "LeftTop"
     only: tuple[str, ...] = ()
     names: tuple[tuple[str, str], ...] = ()
+    bounds: tuple[float, float] | None = None
 
     def shown(self, tags: frozenset[str]) -> bool:
         return not self.only or bool(tags.intersection(self.only))
@@ -94,10 +103,30 @@ class Plot:
     def title(self, tags: frozenset[str]) -> str:
         return next((name for tag, name in self.names if tag in tags), self.name)
 
+    @property
+    def y_range(self) -> tuple[float, float] | None:
+        """The y axis of a bounded quantity: its bounds, a small margin below, and above
+        them LEGEND_BAND of the axis per legend row (or a small margin without a legend)."""
+        if self.bounds is None:
+            return None
+        lo, hi = self.bounds
+        span = hi - lo
+        if self.legend is None:
+            return lo - 0.04 * span, hi + 0.04 * span
+        rows = len(self.series)  # a band of LEGEND_BAND of the axis per row
+        # top - hi = rows * LEGEND_BAND * (top - bottom), bottom = lo - 0.04 span
+        bottom = lo - 0.04 * span
+        top = (hi - rows * LEGEND_BAND * bottom) / (1 - rows * LEGEND_BAND)
+        return bottom, top
 
+
+LABEL_MAX = 16  # characters of a legend name: a legend of them covers under a fifth of a plot
+LEGEND_BAND = 0.15  # share of a plot's height a legend row takes (2 rows: the top 30 %)
 TRAINING = (
-    Plot("Returns", (("eval/return", "evaluation return (mean)"),
-                     ("train/episode_return", "training episode return")), legend="RightBottom"),
+    # Returns, Q and Q - MC return start low (a random policy, critics at zero) and rise:
+    # the top left stays free.
+    Plot("Returns", (("eval/return", "evaluation mean"),
+                     ("train/episode_return", "training")), legend="LeftTop"),
     Plot("Critic loss (TD)", (("train/critic_loss", "critic loss"),
                               ("train/td_loss", "TD"), ("train/rde_loss", "RDE"),
                               ("train/infonce_loss", "InfoNCE"),
@@ -118,34 +147,36 @@ TRAINING = (
                 ("ppo", "Policy loss (clipped surrogate)"))),
     Plot("Policy: entropy and temperature", (
         ("train/entropy", "entropy"), ("train/alpha", "SAC temperature"),
-        ("train/temperature_loss", "SAC temperature loss"),
-        ("train/approx_kl", "PPO approx. KL"), ("train/clip_fraction", "PPO clip fraction"),
-        ("train/explained_variance", "PPO explained variance"),
+        ("train/temperature_loss", "SAC alpha loss"),
+        ("train/approx_kl", "PPO approx. KL"), ("train/clip_fraction", "PPO clip share"),
+        ("train/explained_variance", "PPO expl. var."),
         ("train/std", "PPO action std")), legend="LeftTop",
          only=("sac", "mbpo", "ppo"),
          names=(("ppo", "Policy: entropy, action std, KL, clipping"),)),
     Plot("Q means", (("train/q1", "Q1 (batch)"), ("train/q2", "Q2 (batch)"),
                      ("train/target_q", "TD target"), ("eval/q_mean", "eval min-Q"),
                      ("eval/mc_return_mean", "eval MC return"),
-                     ("ira/neighbour_q_mean", "neighbours' target-Q"),
-                     ("train/value_mean", "PPO value (batch)")), legend="RightBottom",
+                     ("ira/neighbour_q_mean", "neighbours' Q"),
+                     ("train/value_mean", "PPO value")), legend="LeftTop",
          names=(("ppo", "Values"),)),
     Plot("Critic: Q1's last hidden layer at (s, pi(s))", (
-        ("train/q1_active_units", "share of units on (median over states)"),
-        ("train/q1_silent_states", "share of states with every unit off")),
-         legend="RightTop", only=("td3", "alh")),
+        ("train/q1_active_units", "units on, median"),
+        ("train/q1_silent_states", "states, all off")),
+         legend="RightTop", only=("td3", "alh"), bounds=(0.0, 1.0)),
     Plot("Q - MC return (evaluation)", (
-        ("eval/head_gap", "over steps with a complete return"),
-        ("eval/overestimation", "over the whole episode")), legend="RightTop",
+        ("eval/head_gap", "complete returns"),
+        ("eval/overestimation", "whole episode")), legend="LeftTop",
          names=(("ppo", "Value - MC return (evaluation)"),)),
     Plot("mu and retrieval", (("train/mu", "mu"),), extra="ira/", legend="LeftTop",
          only=("retrieval",)),
     Plot("GAG against the policy gradient", (
-        ("ira/gag_grad_ratio", "||dGAG/da|| / ||dQ1/da|| (median over states)"),
-        ("ira/gag_cosine", "cosine of GAG's pull and Q ascent"),
-        ("ira/opt_gain", "Q'(s, a_opt) - Q'(s, pi(s))")), legend="RightTop",
+        ("ira/gag_grad_ratio", "|dGAG|/|dQ1| med"),
+        ("ira/opt_gain", "Q'(a_opt)-Q'(pi)")), legend="RightTop",
          only=("retrieval",), names=(("nearest", "The pull to the nearest action against "
                                                  "the policy gradient"),)),
+    Plot("Cosine of GAG's pull and Q ascent (median)", (("ira/gag_cosine", "cosine"),),
+         legend=None, only=("retrieval",), bounds=(-1.0, 1.0),
+         names=(("nearest", "Cosine of the pull and Q ascent (median)"),)),
     Plot("ALH: hypothesis model", (), extra="alh/", legend="LeftTop", only=("alh",)),
     # MBPO's metrics differ in scale by 1e5 (MSE ~0.1, buffer sizes ~1e5): a view per scale.
     Plot("MBPO: dynamics model error (elites)", (("mbpo/holdout_mse", "held-out MSE"),
@@ -153,23 +184,26 @@ TRAINING = (
          legend="RightTop", only=("mbpo",)),
     Plot("MBPO: model NLL and log-variance bounds", (
         ("mbpo/holdout_nll", "held-out NLL"), ("mbpo/train_nll", "training NLL"),
-        ("mbpo/max_log_var", "max log-variance (mean)"),
-        ("mbpo/min_log_var", "min log-variance (mean)")), legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: rollouts", (("mbpo/rollout_length", "rollout length k"),
-                            ("mbpo/model_reward_mean", "model reward (mean)")),
+        ("mbpo/max_log_var", "max log-var"),
+        ("mbpo/min_log_var", "min log-var")), legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: rollouts", (("mbpo/rollout_length", "rollout length"),
+                            ("mbpo/model_reward_mean", "model reward")),
          legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: epochs per model fit", (("mbpo/model_epochs", "epochs"),), legend="RightTop",
+    Plot("MBPO: epochs per model fit", (("mbpo/model_epochs", "epochs"),), legend=None,
          only=("mbpo",)),
-    Plot("MBPO: data", (("mbpo/model_buffer_size", "model buffer (transitions)"),
-                        ("mbpo/transitions", "real transitions fitted on")),
+    Plot("MBPO: data", (("mbpo/model_buffer_size", "model buffer"),
+                        ("mbpo/transitions", "real fitted on")),
          legend="LeftTop", only=("mbpo",)),
 )
+# At the cursor's default place, the end of the latest data (the time panel follows it),
+# an episode-scoped plot holds its episode in the left half of its window
+# (`_episode_window`): the legends go to the right.
 EVALUATION = (
-    Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend="LeftTop"),
+    Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend=None),
     Plot("Q vs MC return", ((f"{EPISODE}/q/q1", "Q1"), (f"{EPISODE}/q/q2", "Q2"),
                             (f"{EPISODE}/q/min", "min Q"),
                             (f"{EPISODE}/mc_return", "MC return")),
-         extra=f"{EPISODE}/q/", legend="LeftBottom"),
+         extra=f"{EPISODE}/q/", legend="RightTop"),
 )
 
 
@@ -289,9 +323,13 @@ def _plot_view(plot: Plot, tags: frozenset[str] = frozenset(),
         contents.append(f"/{plot.extra}**")
         contents += [f"- /{path}" for other in TRAINING + EVALUATION if other is not plot
                      for path, _ in other.series if path.startswith(plot.extra)]
+    legend = rrb.PlotLegend(visible=False) if plot.legend is None else \
+        rrb.PlotLegend(corner=plot.legend, visible=True)
+    y_range = plot.y_range
     return rrb.TimeSeriesView(name=plot.title(tags), contents=contents,
-                              axis_x=axis or _whole_timeline(),
-                              plot_legend=rrb.PlotLegend(corner=plot.legend))
+                              axis_x=axis or _whole_timeline(), plot_legend=legend,
+                              axis_y=None if y_range is None else
+                              rrb.ScalarAxis(range=y_range))
 
 
 def _probe_column(j: int, layout: Layout) -> rrb.Vertical:
@@ -349,9 +387,9 @@ def blueprint(layout: Layout, active_tab: int | None = None,
             [f"/{EPISODE}/{action_path(group)}"]
         actions.append(rrb.TimeSeriesView(
             name=label, contents=contents, axis_x=window,
-            plot_legend=rrb.PlotLegend(corner="LeftBottom",
+            plot_legend=rrb.PlotLegend(corner="RightTop",  # see EVALUATION
                                        visible=view.action_dims is not None and
-                                       b - a <= LEGEND_MAX)))
+                                       1 < b - a <= LEGEND_MAX)))
     camera = rrb.Spatial2DView(name="Camera (labelled with its evaluation's step)",
                                origin=f"/{EPISODE}/camera")
     evaluation = rrb.Horizontal(
