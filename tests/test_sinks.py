@@ -460,6 +460,46 @@ def test_series_have_distinct_colours_and_names_per_plot(run):
     assert len({tuple(c) for c in colours}) == 3
 
 
+
+def log_lines(path):
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path == "/log":
+            out += [t[0] for t in chunk.to_record_batch().to_pydict()["TextLog:text"]]
+    return out
+
+
+@pytest.mark.parametrize("after", ["text", "rows"])
+def test_the_last_log_lines_alone_make_a_segment_without_the_layout(tmp_path, after):
+    """Each segment with data holds the layout once (so it opens alone as the run does); log
+    lines that come alone after the last checkpoint (main's "done" line) make a segment
+    without it, a fraction of the size; rows after a checkpoint make a segment with it."""
+    from rerun.chunk import RrdReader
+
+    from ira.logger import Clock
+    from ira.sinks import rerun_sink
+
+    sink = rerun_sink.RerunSink(str(tmp_path), "t", 80, rerun_sink.Layout(num_probes=2))
+    sink.view = rerun_sink.View(episode_frames=10, action_dims=2)
+    sink.text(Clock(0, 0, 0), "training ...")
+    sink.scalars(Clock(1, 2, 1), {"train/critic_loss": 1.0, "eval/return": 3.0})
+    sink.position()  # the last checkpoint
+    if after == "rows":
+        sink.scalars(Clock(2, 4, 2), {"train/critic_loss": 0.5})
+    sink.text(Clock(2, 4, 2), "done: score 3.0")
+    sink.close()
+    (_, first), (_, last) = segments(str(tmp_path))
+    assert len(RrdReader(first).blueprints()) == 1
+    assert "training ..." in log_lines(first) and log_lines(last) == ["done: score 3.0"]
+    if after == "text":
+        assert RrdReader(last).blueprints() == []
+        assert os.path.getsize(last) < os.path.getsize(first) / 10
+    else:
+        assert len(RrdReader(last).blueprints()) == 1
+
+
 _DISK_FULL = r"""
 import errno, sys
 from ira.logger import Clock

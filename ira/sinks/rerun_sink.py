@@ -514,12 +514,20 @@ class RerunSink(Sink):
         return self.single_file or segment_path(self.workdir, self.segment)
 
     # ------------------------------------------------------------------ segments
-    def _stream(self) -> rr.RecordingStream:
-        """The open segment; a new one starts with the one copy of the layout it holds."""
+    def _stream(self, layout: bool = True) -> rr.RecordingStream:
+        """The open segment; a new one starts with the one copy of the layout it holds
+        (layout=False: none, for a segment that holds only the run's last log lines).
+
+        Every segment that holds data carries the layout (~0.3 MB, ~110 chunks of ~2.7 KB:
+        Arrow's schema per chunk), so that one segment opened alone opens as the run does;
+        opened together, the viewer keeps one layout per application id."""
         if self.rec is None:
             rec = rr.RecordingStream(self.app_id, recording_id=self.recording_id)
             with self._writing():
-                rec.save(self.path, default_blueprint=self._blueprint())
+                if layout:
+                    rec.save(self.path, default_blueprint=self._blueprint())
+                else:
+                    rec.save(self.path)
             props = {"segment": str(self.segment), **self.properties}
             rec.send_property("run", rr.AnyValues(**props))
             self.rec, self._scene_logged, self._styled = rec, False, set()
@@ -559,6 +567,12 @@ class RerunSink(Sink):
                 self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def close(self) -> None:
+        """Ends the writing. Log lines that came after the last checkpoint and alone (the
+        run's "done" line) go to a segment without the layout: a layout of ~0.3 MB for one
+        line, where the segments before it carry it."""
+        if self.rec is None and not self._pending and self._pending_text and \
+                self.view is not None and self.segment > 0 and self.single_file is None:
+            self._stream(layout=False)
         self._send_pending()
         if self.rec is not None:
             rec, self.rec = self.rec, None
