@@ -51,6 +51,38 @@ def random_episode(env, steps: int) -> EpisodeRecord:
                          body_pos=np.array(pos, np.float32), body_quat=np.array(quat, np.float32))
 
 
+def read_poses(path: str, body_names: list[str], frames: np.ndarray):
+    """The per-step poses the sink logged, as the evaluation hooks record them: body_pos
+    [T, nbody, 3], body_quat [T, nbody, 4] (wxyz; the world and bodies without a logged
+    pose at the origin), the logged world/focus translations [T, 3], and the bodies with a
+    pose at every one of `frames` (the frame timeline's values of the episode's steps)."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, dict[int, tuple]] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        d = chunk.to_record_batch().to_pydict()
+        if chunk.is_static or "Transform3D:translation" not in d:
+            continue
+        quats = d.get("Transform3D:quaternion", [None] * len(d["frame"]))
+        for f, t, q in zip(d["frame"], d["Transform3D:translation"], quats):
+            rows.setdefault(chunk.entity_path, {})[int(f)] = (t[0], q[0] if q else None)
+    T, index = len(frames), {f"/world/{n}": b for b, n in enumerate(body_names)}
+    pos = np.zeros((T, len(body_names), 3))
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (T, len(body_names), 1))
+    posed = set()
+    for entity, by_frame in rows.items():
+        if entity not in index or not all(int(f) in by_frame for f in frames):
+            continue
+        b = index[entity]
+        posed.add(body_names[b])
+        for t, f in enumerate(frames):
+            xyz, xyzw = by_frame[int(f)]
+            pos[t, b] = xyz
+            quat[t, b] = np.roll(xyzw, 1)  # xyzw -> wxyz
+    focus = np.array([rows["/world/focus"][int(f)][0] for f in frames], np.float64)
+    return pos, quat, focus, posed
+
+
 def read_static(path: str) -> dict[str, dict]:
     from rerun.chunk import RrdReader
 
@@ -64,9 +96,10 @@ def read_static(path: str) -> dict[str, dict]:
 @pytest.mark.parametrize("config_path", CONFIGS)
 def test_every_task_frames_its_body(config_path, tmp_path):
     """The sink's scene of a random episode of each task: the shapes it logs are the
-    drawn primitives (no floor), each with a non-zero size; world/focus spans the body's
-    reach; and in each of Rerun's eyes, with the blueprint's eye distance, every shape of
-    the body lies inside the view at every step and spans a visible share of it."""
+    drawn primitives (no floor), each with a size in every dimension; world/focus spans the
+    body's reach; every moving body has a logged pose at every step (the recorded one); and
+    in each of Rerun's eyes, with the blueprint's eye distance, every shape of the body at
+    the logged poses lies inside the view at every step and spans a visible share of it."""
     from tests.test_sinks import blueprint_rows, read_focus_half
 
     config = config_of(config_path)
@@ -90,7 +123,11 @@ def test_every_task_frames_its_body(config_path, tmp_path):
     for entity in shapes:
         for key in SHAPES & set(static[entity]):
             values = np.array(static[entity][key][-1], np.float64)
-            assert values.size and np.all(np.abs(values).max(axis=-1) > 0), (entity, key)
+            assert values.size and np.all(np.isfinite(values)), (entity, key)
+            if key == "Mesh3D:vertex_positions":  # spans an area at least
+                assert np.sum(np.ptp(values, axis=0) > 0) >= 2, (entity, key)
+            else:  # half-sizes, lengths, radii: none zero (a flat box or disc is unseen)
+                assert np.all(values > 0), (entity, key, values)
     half = read_focus_half(path)
     assert half == pytest.approx(sink.view.half) and half >= framing.MIN_HALF
     eye = {}
@@ -99,9 +136,15 @@ def test_every_task_frames_its_body(config_path, tmp_path):
             eye = c
     distance = float(np.linalg.norm(np.subtract(eye["EyeControls3D:position"][0],
                                                 eye["EyeControls3D:look_target"][0])))
-    points = framing.world_points(drawn, scene.body_names, record.body_pos.astype(np.float64),
-                                  record.body_quat.astype(np.float64))
-    focus = record.body_pos[:, scene.focus].astype(np.float64)
+    frames = np.arange(record.length) * record.frames_per_step
+    body_pos, body_quat, focus, posed = read_poses(path, scene.body_names, frames)
+    assert posed == {scene.body_names[int(b)] for b in scene.moving}
+    assert {p.body for p in drawn} - {"world"} <= posed  # every drawn body shape moves
+    moving = list(scene.moving)
+    np.testing.assert_allclose(body_pos[:, moving], record.body_pos[:, moving], atol=1e-6)
+    np.testing.assert_allclose(body_quat[:, moving], record.body_quat[:, moving], atol=1e-6)
+    np.testing.assert_allclose(focus, record.body_pos[:, scene.focus], atol=1e-6)
+    points = framing.world_points(drawn, scene.body_names, body_pos, body_quat)
     direction = -rerun_sink.EYE_OFFSET
     for name, framed in framing.check(points, focus, direction, half, distance).items():
         assert framed.inside, f"{config_path}: the body leaves the view ({name})"

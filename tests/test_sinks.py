@@ -432,6 +432,30 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
         assert not any(name.startswith("p0:") for name, _ in views)
     if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log
         assert logs == {"/log"} and "/probes/log" not in entities
+    assert_series_only_where_defined(cfg, entities)
+
+
+def assert_series_only_where_defined(cfg, entities: set[str]) -> None:
+    """The evaluation episode's per-step series and the probes hold only quantities the
+    run defines: one Q per critic (PPO: V alone), their minimum only over two or more;
+    neighbours only for the retrieving algorithms, their target-Q ranking (target_q, opt,
+    sub, a_sub) only for IRA's best-of-k anchor with k > 1 (NN-TD3 takes the one nearest)."""
+    ep = "/eval/episode_0"
+    critics = 1 if cfg.algorithm == "ppo" else int(cfg.agent.num_critics)
+    want_q = {f"{ep}/q/q{i + 1}" for i in range(critics)} | (
+        {f"{ep}/q/min"} if critics > 1 else set())
+    assert {e for e in entities if e.startswith(f"{ep}/q/")} == want_q, cfg.algorithm
+    retrieves = cfg.algorithm in ("ira", "nntd3")
+    ranked = configlib.spec_of(cfg).anchor == "best_of_k" and cfg.ira.k > 1
+    neighbours = {e.rsplit("/", 1)[1] for e in entities if e.startswith(f"{ep}/neighbours/")}
+    assert neighbours == ({"distance"} | ({"target_q", "opt", "sub"} if ranked else set())
+                          if retrieves else set()), cfg.algorithm
+    probe = {e.split("/", 3)[3] for e in entities if e.startswith("/probes/p0/")}
+    if cfg.algorithm != "ppo":
+        assert probe == {"action/pi", "q_pi"} | (
+            {"neighbours/distance", "action/a_opt"} if retrieves else set()) | (
+            {"neighbours/target_q", "neighbours/opt", "neighbours/sub", "action/a_sub"}
+            if ranked else set()), cfg.algorithm
 
 
 def test_series_have_distinct_colours_and_names_per_plot(run):
@@ -472,10 +496,11 @@ def log_lines(path):
 
 
 @pytest.mark.parametrize("after", ["text", "rows"])
-def test_the_last_log_lines_alone_make_a_segment_without_the_layout(tmp_path, after):
-    """Each segment with data holds the layout once (so it opens alone as the run does); log
-    lines that come alone after the last checkpoint (main's "done" line) make a segment
-    without it, a fraction of the size; rows after a checkpoint make a segment with it."""
+def test_every_segment_holds_the_layout_once(tmp_path, after):
+    """Each segment holds the layout once, also one that holds only the log lines after the
+    last checkpoint (main's "done" line): Rerun 0.41's viewer, given a run's segments
+    together, opens with its own heuristic layout when the last one has none
+    (`bench/archive/recordings/`, issue 43)."""
     from rerun.chunk import RrdReader
 
     from ira.logger import Clock
@@ -491,13 +516,9 @@ def test_the_last_log_lines_alone_make_a_segment_without_the_layout(tmp_path, af
     sink.text(Clock(2, 4, 2), "done: score 3.0")
     sink.close()
     (_, first), (_, last) = segments(str(tmp_path))
-    assert len(RrdReader(first).blueprints()) == 1
     assert "training ..." in log_lines(first) and log_lines(last) == ["done: score 3.0"]
-    if after == "text":
-        assert RrdReader(last).blueprints() == []
-        assert os.path.getsize(last) < os.path.getsize(first) / 10
-    else:
-        assert len(RrdReader(last).blueprints()) == 1
+    for path in (first, last):
+        assert len(RrdReader(path).blueprints()) == 1, path
 
 
 _DISK_FULL = r"""

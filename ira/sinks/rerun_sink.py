@@ -7,8 +7,9 @@ updates), all three on every row. Entities:
   `train/actor_q_loss` = actor_loss - gag_loss, so the actor's -Q term and GAG plot apart
   (the critic's TD and RDE terms arrive apart already, as td_loss and rde_loss);
 - a recorded evaluation episode under `eval/episode_<i>/`: reward, discount, mc_return,
-  q/q1..qE, q/min, action and obs (one series per dimension), neighbours/distance and
-  neighbours/target_q (one series per neighbour), neighbours/opt and /sub (indices), and
+  q/q1..qE, q/min (E > 1: one critic, DDPG's or PPO's V, has no minimum over critics),
+  action and obs (one series per dimension), neighbours/distance and neighbours/target_q
+  (one series per neighbour), neighbours/opt and /sub (indices; K > 1), and
   `camera` (JPEG). Its rows sit on the `frame` timeline at the evaluation's frame plus the
   frame within the episode (`step` and `update` stay at the evaluation's values), so
   evaluations follow each other without overlapping;
@@ -514,20 +515,19 @@ class RerunSink(Sink):
         return self.single_file or segment_path(self.workdir, self.segment)
 
     # ------------------------------------------------------------------ segments
-    def _stream(self, layout: bool = True) -> rr.RecordingStream:
-        """The open segment; a new one starts with the one copy of the layout it holds
-        (layout=False: none, for a segment that holds only the run's last log lines).
+    def _stream(self) -> rr.RecordingStream:
+        """The open segment; a new one starts with the one copy of the layout it holds.
 
-        Every segment that holds data carries the layout (~0.3 MB, ~110 chunks of ~2.7 KB:
-        Arrow's schema per chunk), so that one segment opened alone opens as the run does;
-        opened together, the viewer keeps one layout per application id."""
+        Every segment carries the layout (~0.3 MB, ~110 chunks of ~2.7 KB: Arrow's schema
+        per chunk), so that one segment opened alone opens as the run does, and because
+        Rerun 0.41's viewer, given the run's segments together, opens with its own
+        heuristic layout when the last one has none (seen with `tools/screenshot_recording.py`
+        on a run whose "done" line alone was in a segment without it, issue 43); opened
+        together, the viewer keeps one layout per application id."""
         if self.rec is None:
             rec = rr.RecordingStream(self.app_id, recording_id=self.recording_id)
             with self._writing():
-                if layout:
-                    rec.save(self.path, default_blueprint=self._blueprint())
-                else:
-                    rec.save(self.path)
+                rec.save(self.path, default_blueprint=self._blueprint())
             props = {"segment": str(self.segment), **self.properties}
             rec.send_property("run", rr.AnyValues(**props))
             self.rec, self._scene_logged, self._styled = rec, False, set()
@@ -567,12 +567,7 @@ class RerunSink(Sink):
                 self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def close(self) -> None:
-        """Ends the writing. Log lines that came after the last checkpoint and alone (the
-        run's "done" line) go to a segment without the layout: a layout of ~0.3 MB for one
-        line, where the segments before it carry it."""
-        if self.rec is None and not self._pending and self._pending_text and \
-                self.view is not None and self.segment > 0 and self.single_file is None:
-            self._stream(layout=False)
+        """Ends the writing (what is still buffered first)."""
         self._send_pending()
         if self.rec is not None:
             rec, self.rec = self.rec, None
@@ -716,7 +711,8 @@ class RerunSink(Sink):
         series("mc_return", record.mc_return)
         for e in range(record.q.shape[1]):
             series(f"q/q{e + 1}", record.q[:, e])
-        series("q/min", record.q.min(axis=1))
+        if record.q.shape[1] > 1:  # one critic (DDPG; PPO's V) has no min over critics
+            series("q/min", record.q.min(axis=1))
         for a, b in action_groups(record.action.shape[1]):
             group = record.action[:, a:b]
             series(action_path((a, b)), group[:, 0] if b - a == 1 else group)
