@@ -9,7 +9,7 @@
 # into OUT/TASK/{training,evaluation}.png, its output in OUT/TASK/shot.log. One line per
 # task goes to OUT/summary.tsv: task, commit, Evaluation share, verdict, run s, shot s.
 # With --docs the PNGs are copied to docs/recordings/tasks/TASK-{training,evaluation}.png
-# (quantized to 256 colours with Pillow when over 300 KB). A task whose run dir already
+# (quantized to 256 colours with Pillow: ~70-120 KB each). A task whose run dir already
 # holds a finished run (summary.json) is not trained again. Slow: ~4-5 min per tab on two
 # loaded cores, plus the run (the README's table says how long the last sweep took).
 # Run from anywhere; everything runs under nice -n 5. Needs chromium (apt-get install chromium).
@@ -55,13 +55,10 @@ for task in $tasks; do
   if [ $docs = 1 ] && [ -f "$dir/evaluation.png" ]; then
     for tab in training evaluation; do
       ./run python -c "
-import os, sys
+import sys
 from PIL import Image
 src, dst = sys.argv[1:]
-if os.path.getsize(src) > 300_000:
-    Image.open(src).convert('RGB').quantize(256).save(dst, optimize=True)
-else:
-    Image.open(src).save(dst, optimize=True)
+Image.open(src).convert('RGB').quantize(256).save(dst, optimize=True)
 " "$dir/$tab.png" "docs/recordings/tasks/$task-$tab.png"
     done
   fi
