@@ -65,3 +65,26 @@ def test_tab_titles_are_the_runs_of_ink_in_the_first_band_right_of_the_border():
         img[44:56, x0 + 12:x1] = 40  # name (letters closer than `gap`)
     img[70:80, 110:400] = 30  # the views' titles below the tab bar
     assert shots.tab_titles(img) == [(129, 50), (199, 50), (269, 50)]
+
+
+def test_the_task_table_rows_come_from_the_summaries(tmp_path, capsys):
+    """tools/screenshot_table.py: one row per task in the README's order, a task's last line
+    winning, the tab times read from its shot.log."""
+    import screenshot_table
+
+    for out, lines in (("a", ["walker\tc1\t0.0100\tok\t10\t20", "walker\tc2\t0.0032\tok\t0\t9"]),
+                       ("b", ["gym-hopper\tc1\tnone\terror 2\t5\t6"])):
+        for line in lines:
+            task = line.split("\t")[0]
+            os.makedirs(tmp_path / out / task, exist_ok=True)
+            (tmp_path / out / task / "shot.log").write_text(
+                "x/training.png: Training: no 3D panel; 7 s\n"
+                "x/evaluation.png: Evaluation: 3D panel ...: 0.0032 non-grid (ok); 8 s\n")
+        (tmp_path / out / "summary.tsv").write_text("\n".join(lines) + "\n")
+    assert screenshot_table.main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows == [
+        "| walker (`configs/walker.py`) | c2 | 0.0032 | ok | 0 s | 7 s | 8 s | "
+        "[Training](walker-training.png), [Evaluation](walker-evaluation.png) |",
+        "| gym-hopper (`configs/gym/hopper.py`) | c1 | none | error 2 | 5 s | 7 s | 8 s | "
+        "[Training](gym-hopper-training.png), [Evaluation](gym-hopper-evaluation.png) |"]

@@ -519,6 +519,16 @@ def test_every_segment_holds_the_layout_once(tmp_path, after):
     assert "training ..." in log_lines(first) and log_lines(last) == ["done: score 3.0"]
     for path in (first, last):
         assert len(RrdReader(path).blueprints()) == 1, path
+    # tools/rrd_sizes.py counts one layout per file, most of the lone line's segment
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    try:
+        import rrd_sizes
+    finally:
+        sys.path.pop(0)
+    sizes = [rrd_sizes.sizes(p, str(tmp_path)) for p in (first, last)]
+    assert [s["blueprints"] for s in sizes] == [1, 1]
+    assert sizes[0]["blueprint_chunks"] == sizes[1]["blueprint_chunks"] > 10
+    assert 0.5 * sizes[1]["bytes"] < sizes[1]["blueprint_bytes"] < sizes[1]["bytes"]
 
 
 _DISK_FULL = r"""
