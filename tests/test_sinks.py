@@ -4,6 +4,7 @@ import copy
 import glob
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -236,7 +237,7 @@ def test_blueprint_opens_on_the_whole_run(run):
                      "Critic: Q1's last hidden layer at (s, pi(s))"}
     assert not names & {"ALH: hypothesis model", "MBPO: rollouts",
                         "Policy: entropy and temperature"}
-    assert len(plots) == 8 + 3 + 4
+    assert len(plots) == 9 + 3 + 4
     episode_frames = EPISODE * capture.episodes[0][1].frames_per_step
     for p in plots:
         scoped = comps[p]["ViewBlueprint:display_name"][0] in {"Reward", "Q vs MC return",
@@ -257,6 +258,110 @@ def test_blueprint_opens_on_the_whole_run(run):
     assert np.linalg.norm(position - target) == pytest.approx(framing.eye_distance(focus))
     logs = {comps[p]["ViewBlueprint:space_origin"][0] for p, k in kind.items() if k == "TextLog"}
     assert logs == {"/log", "/probes/log"}
+
+
+
+def series_names(paths):
+    """entity path -> the legend names of its series (its static SeriesLines)."""
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for path in paths:
+        for chunk in RrdReader(path).stream().to_chunks():
+            d = chunk.to_record_batch().to_pydict()
+            if chunk.is_static and "SeriesLines:names" in d:
+                out[chunk.entity_path] = d["SeriesLines:names"][-1]
+    return out
+
+
+def scalar_range(paths, entity):
+    """(min, max) over every value a scalar entity holds in the segment files."""
+    from rerun.chunk import RrdReader
+
+    values = []
+    for path in paths:
+        for chunk in RrdReader(path).stream().to_chunks():
+            if chunk.entity_path == entity and not chunk.is_static:
+                d = chunk.to_record_batch().to_pydict()
+                values += [v for row in d["Scalars:scalars"] for v in row]
+    return min(values), max(values)
+
+
+# The legend placement chosen per plot (rerun_sink.TRAINING / EVALUATION): the corner the
+# plot's data leave free, None where the plot's one series needs no legend.
+LEGEND_CORNERS = {
+    "Returns": "LeftTop", "Q means": "LeftTop", "Q - MC return (evaluation)": "LeftTop",
+    "Critic loss = TD + RDE": "LeftTop", "Actor loss = -Q + GAG": "LeftBottom",
+    "Critic: Q1's last hidden layer at (s, pi(s))": "RightTop",
+    "GAG against the policy gradient": "RightTop",
+    "Cosine of GAG's pull and Q ascent (median)": None, "mu and retrieval": "LeftTop",
+    "Reward": None, "Q vs MC return": "RightTop", "Action a0": None,
+}
+
+
+def test_legends_leave_the_data_free(run):
+    """Rerun 0.41 draws a legend inside a corner of the data area (PlotLegend: corner,
+    visible; nothing outside the plot), so each legend of IRA's default layout is placed
+    where the data are not: the corner per plot (LEGEND_CORNERS); no legend for one series;
+    short names; the episode-scoped plots' legends on the right, the half of their window
+    past the time cursor, which follows the latest data (nothing lies past it); and the
+    bounded quantities on an axis whose band above their bounds holds the legend, with
+    every logged value inside the bounds."""
+    from ira.sinks import rerun_sink
+
+    workdir, _, _ = run
+    segs = [p for _, p in segments(workdir)]
+    comps = {}
+    for path, c in blueprint_rows(segs[0]):
+        comps.setdefault(path, {}).update(c)
+    queries = {p.rsplit("/", 1)[0]: c["ViewContents:query"] for p, c in comps.items()
+               if "ViewContents:query" in c}
+    names = series_names(segs)
+    plots = {c["ViewBlueprint:display_name"][0]: p for p, c in comps.items()
+             if c.get("ViewBlueprint:class_identifier") == ["TimeSeries"]
+             and not re.match(r"p\d+: ", c["ViewBlueprint:display_name"][0])}  # probes: none
+    assert set(plots) == set(LEGEND_CORNERS)
+    declared = {p.title(frozenset({"ira", "td3", "retrieval", "best_of_k", "rde"})): p
+                for p in rerun_sink.TRAINING + rerun_sink.EVALUATION}
+    corners = {1: "LeftTop", 2: "RightTop", 3: "LeftBottom", 4: "RightBottom"}  # Corner2D
+    for title, view in plots.items():
+        legend = comps[f"{view}/PlotLegend"]
+        shown = [e for e in names if query_matches(queries[view], e)]
+        labels = [n for e in shown for n in names[e]]
+        assert shown, title
+        if LEGEND_CORNERS[title] is None:
+            assert legend["PlotLegend:visible"] == [False], title
+            assert len(labels) == 1, (title, labels)  # the title names the one series
+            continue
+        assert legend["PlotLegend:visible"] == [True], title
+        assert corners[legend["PlotLegend:corner"][0]] == LEGEND_CORNERS[title], title
+        plot = declared.get(title)
+        assert len(labels) > 1 or (plot is not None and (len(plot.series) > 1 or plot.extra)), \
+            (title, labels)  # a legend only where a plot can hold several series
+        if plot is not None:  # the names given (a glob's further series keep their own)
+            for _, label in plot.series:
+                assert len(label) <= rerun_sink.LABEL_MAX, (title, label)
+        if title in ("Reward", "Q vs MC return") or title.startswith("Action"):
+            assert LEGEND_CORNERS[title].startswith("Right")
+    # The time cursor follows the latest data, and the scoped plots' windows reach one
+    # episode past it: nothing is drawn right of the cursor, where their legends are.
+    assert comps["/time_panel"]["TimePanelBlueprint:play_state"] == [3]
+    # Bounded quantities: the y axis spans the bounds and, above them, the legend's rows.
+    for title, view in plots.items():
+        plot = declared.get(title)
+        if plot is None or plot.bounds is None:
+            continue
+        lo, hi = plot.bounds
+        bottom, top = comps[f"{view}/ScalarAxis"]["ScalarAxis:range"][0]
+        assert bottom < lo and top > hi, title
+        rows = 0 if plot.legend is None else len(plot.series)
+        assert (top - hi) / (top - bottom) >= rows * rerun_sink.LEGEND_BAND - 1e-9, title
+        for path, _ in plot.series:
+            vmin, vmax = scalar_range(segs, f"/{path}")
+            assert lo <= vmin and vmax <= hi, (title, path, vmin, vmax)
+    # Only bounded quantities get a fixed axis: the others fit their data.
+    fixed = {t for t, v in plots.items() if f"{v}/ScalarAxis" in comps}
+    assert fixed == {t for t, p in declared.items() if p.bounds is not None and t in plots}
 
 
 def default_views(path):
@@ -327,6 +432,30 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
         assert not any(name.startswith("p0:") for name, _ in views)
     if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log
         assert logs == {"/log"} and "/probes/log" not in entities
+    assert_series_only_where_defined(cfg, entities)
+
+
+def assert_series_only_where_defined(cfg, entities: set[str]) -> None:
+    """The evaluation episode's per-step series and the probes hold only quantities the
+    run defines: one Q per critic (PPO: V alone), their minimum only over two or more;
+    neighbours only for the retrieving algorithms, their target-Q ranking (target_q, opt,
+    sub, a_sub) only for IRA's best-of-k anchor with k > 1 (NN-TD3 takes the one nearest)."""
+    ep = "/eval/episode_0"
+    critics = 1 if cfg.algorithm == "ppo" else int(cfg.agent.num_critics)
+    want_q = {f"{ep}/q/q{i + 1}" for i in range(critics)} | (
+        {f"{ep}/q/min"} if critics > 1 else set())
+    assert {e for e in entities if e.startswith(f"{ep}/q/")} == want_q, cfg.algorithm
+    retrieves = cfg.algorithm in ("ira", "nntd3")
+    ranked = configlib.spec_of(cfg).anchor == "best_of_k" and cfg.ira.k > 1
+    neighbours = {e.rsplit("/", 1)[1] for e in entities if e.startswith(f"{ep}/neighbours/")}
+    assert neighbours == ({"distance"} | ({"target_q", "opt", "sub"} if ranked else set())
+                          if retrieves else set()), cfg.algorithm
+    probe = {e.split("/", 3)[3] for e in entities if e.startswith("/probes/p0/")}
+    if cfg.algorithm != "ppo":
+        assert probe == {"action/pi", "q_pi"} | (
+            {"neighbours/distance", "action/a_opt"} if retrieves else set()) | (
+            {"neighbours/target_q", "neighbours/opt", "neighbours/sub", "action/a_sub"}
+            if ranked else set()), cfg.algorithm
 
 
 def test_series_have_distinct_colours_and_names_per_plot(run):
@@ -353,6 +482,53 @@ def test_series_have_distinct_colours_and_names_per_plot(run):
         "eval/episode_0/action"]
     assert names == ["action[0]", "action[1]", "action[2]"]
     assert len({tuple(c) for c in colours}) == 3
+
+
+
+def log_lines(path):
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path == "/log":
+            out += [t[0] for t in chunk.to_record_batch().to_pydict()["TextLog:text"]]
+    return out
+
+
+@pytest.mark.parametrize("after", ["text", "rows"])
+def test_every_segment_holds_the_layout_once(tmp_path, after):
+    """Each segment holds the layout once, also one that holds only the log lines after the
+    last checkpoint (main's "done" line): Rerun 0.41's viewer, given a run's segments
+    together, opens with its own heuristic layout when the last one has none
+    (`bench/archive/recordings/`, issue 43)."""
+    from rerun.chunk import RrdReader
+
+    from ira.logger import Clock
+    from ira.sinks import rerun_sink
+
+    sink = rerun_sink.RerunSink(str(tmp_path), "t", 80, rerun_sink.Layout(num_probes=2))
+    sink.view = rerun_sink.View(episode_frames=10, action_dims=2)
+    sink.text(Clock(0, 0, 0), "training ...")
+    sink.scalars(Clock(1, 2, 1), {"train/critic_loss": 1.0, "eval/return": 3.0})
+    sink.position()  # the last checkpoint
+    if after == "rows":
+        sink.scalars(Clock(2, 4, 2), {"train/critic_loss": 0.5})
+    sink.text(Clock(2, 4, 2), "done: score 3.0")
+    sink.close()
+    (_, first), (_, last) = segments(str(tmp_path))
+    assert "training ..." in log_lines(first) and log_lines(last) == ["done: score 3.0"]
+    for path in (first, last):
+        assert len(RrdReader(path).blueprints()) == 1, path
+    # tools/rrd_sizes.py counts one layout per file, most of the lone line's segment
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    try:
+        import rrd_sizes
+    finally:
+        sys.path.pop(0)
+    sizes = [rrd_sizes.sizes(p, str(tmp_path)) for p in (first, last)]
+    assert [s["blueprints"] for s in sizes] == [1, 1]
+    assert sizes[0]["blueprint_chunks"] == sizes[1]["blueprint_chunks"] > 10
+    assert 0.5 * sizes[1]["bytes"] < sizes[1]["blueprint_bytes"] < sizes[1]["bytes"]
 
 
 _DISK_FULL = r"""

@@ -7,8 +7,9 @@ updates), all three on every row. Entities:
   `train/actor_q_loss` = actor_loss - gag_loss, so the actor's -Q term and GAG plot apart
   (the critic's TD and RDE terms arrive apart already, as td_loss and rde_loss);
 - a recorded evaluation episode under `eval/episode_<i>/`: reward, discount, mc_return,
-  q/q1..qE, q/min, action and obs (one series per dimension), neighbours/distance and
-  neighbours/target_q (one series per neighbour), neighbours/opt and /sub (indices), and
+  q/q1..qE, q/min (E > 1: one critic, DDPG's or PPO's V, has no minimum over critics),
+  action and obs (one series per dimension), neighbours/distance and neighbours/target_q
+  (one series per neighbour), neighbours/opt and /sub (indices; K > 1), and
   `camera` (JPEG). Its rows sit on the `frame` timeline at the evaluation's frame plus the
   frame within the episode (`step` and `update` stay at the evaluation's values), so
   evaluations follow each other without overlapping;
@@ -78,16 +79,25 @@ EPISODE = "eval/episode_0"  # the recorded episode the Evaluation tab shows
 @dataclasses.dataclass(frozen=True)
 class Plot:
     """One time-series view: its series (entity path, legend name) in colour order, a glob
-    of further entities (coloured after them as they appear), the legend's corner, the
-    run tags (`Layout`) of the runs that log its metrics (empty: every run), and titles for
-    runs with a given tag (the first that matches; `name` otherwise)."""
+    of further entities (coloured after them as they appear), the legend's corner (None:
+    no legend, the title names the one series), the bounds of a quantity that cannot leave
+    them (a share, a cosine: the y axis then spans them with a band above for the legend,
+    `y_range`), the run tags (`Layout`) of the runs that log its metrics (empty: every run),
+    and titles for runs with a given tag (the first that matches; `name` otherwise).
+
+    Rerun 0.41's blueprint places a legend only in one of the plot's four corners, inside
+    the data area (`rrb.PlotLegend(corner, visible)`), so legends are kept off the data by
+    short names (`LABEL_MAX`), the corner that the quantity's course leaves free (curves
+    that rise from a zero-initialised start: the top left) and, for bounded quantities, an
+    axis with room above the bounds."""
 
     name: str
     series: tuple[tuple[str, str], ...]
     extra: str | None = None
-    legend: str = "LeftTop"
+    legend: str | None = "LeftTop"
     only: tuple[str, ...] = ()
     names: tuple[tuple[str, str], ...] = ()
+    bounds: tuple[float, float] | None = None
 
     def shown(self, tags: frozenset[str]) -> bool:
         return not self.only or bool(tags.intersection(self.only))
@@ -95,10 +105,30 @@ class Plot:
     def title(self, tags: frozenset[str]) -> str:
         return next((name for tag, name in self.names if tag in tags), self.name)
 
+    @property
+    def y_range(self) -> tuple[float, float] | None:
+        """The y axis of a bounded quantity: its bounds, a small margin below, and above
+        them LEGEND_BAND of the axis per legend row (or a small margin without a legend)."""
+        if self.bounds is None:
+            return None
+        lo, hi = self.bounds
+        span = hi - lo
+        if self.legend is None:
+            return lo - 0.04 * span, hi + 0.04 * span
+        rows = len(self.series)  # a band of LEGEND_BAND of the axis per row
+        # top - hi = rows * LEGEND_BAND * (top - bottom), bottom = lo - 0.04 span
+        bottom = lo - 0.04 * span
+        top = (hi - rows * LEGEND_BAND * bottom) / (1 - rows * LEGEND_BAND)
+        return bottom, top
 
+
+LABEL_MAX = 16  # characters of a legend name: a legend of them covers under a fifth of a plot
+LEGEND_BAND = 0.15  # share of a plot's height a legend row takes (2 rows: the top 30 %)
 TRAINING = (
-    Plot("Returns", ((mk.EVAL_RETURN, "evaluation return (mean)"),
-                     (mk.TRAIN_EPISODE_RETURN, "training episode return")), legend="RightBottom"),
+    # Returns, Q and Q - MC return start low (a random policy, critics at zero) and rise:
+    # the top left stays free.
+    Plot("Returns", ((mk.EVAL_RETURN, "evaluation mean"),
+                     (mk.TRAIN_EPISODE_RETURN, "training")), legend="LeftTop"),
     Plot("Critic loss (TD)", ((mk.TRAIN_CRITIC_LOSS, "critic loss"),
                               (mk.TRAIN_TD_LOSS, "TD"), (mk.TRAIN_RDE_LOSS, "RDE"),
                               (mk.TRAIN_INFONCE_LOSS, "InfoNCE"),
@@ -119,34 +149,36 @@ TRAINING = (
                 ("ppo", "Policy loss (clipped surrogate)"))),
     Plot("Policy: entropy and temperature", (
         (mk.TRAIN_ENTROPY, "entropy"), (mk.TRAIN_ALPHA, "SAC temperature"),
-        (mk.TRAIN_TEMPERATURE_LOSS, "SAC temperature loss"),
-        (mk.TRAIN_APPROX_KL, "PPO approx. KL"), (mk.TRAIN_CLIP_FRACTION, "PPO clip fraction"),
-        (mk.TRAIN_EXPLAINED_VARIANCE, "PPO explained variance"),
+        (mk.TRAIN_TEMPERATURE_LOSS, "SAC alpha loss"),
+        (mk.TRAIN_APPROX_KL, "PPO approx. KL"), (mk.TRAIN_CLIP_FRACTION, "PPO clip share"),
+        (mk.TRAIN_EXPLAINED_VARIANCE, "PPO expl. var."),
         (mk.TRAIN_STD, "PPO action std")), legend="LeftTop",
          only=("sac", "mbpo", "ppo"),
          names=(("ppo", "Policy: entropy, action std, KL, clipping"),)),
     Plot("Q means", ((mk.TRAIN_Q1, "Q1 (batch)"), (mk.TRAIN_Q2, "Q2 (batch)"),
                      (mk.TRAIN_TARGET_Q, "TD target"), (mk.EVAL_Q_MEAN, "eval min-Q"),
                      (mk.EVAL_MC_RETURN_MEAN, "eval MC return"),
-                     (mk.IRA_NEIGHBOUR_Q_MEAN, "neighbours' target-Q"),
-                     (mk.TRAIN_VALUE_MEAN, "PPO value (batch)")), legend="RightBottom",
+                     (mk.IRA_NEIGHBOUR_Q_MEAN, "neighbours' Q"),
+                     (mk.TRAIN_VALUE_MEAN, "PPO value")), legend="LeftTop",
          names=(("ppo", "Values"),)),
     Plot("Critic: Q1's last hidden layer at (s, pi(s))", (
-        (mk.TRAIN_Q1_ACTIVE_UNITS, "share of units on (median over states)"),
-        (mk.TRAIN_Q1_SILENT_STATES, "share of states with every unit off")),
-         legend="RightTop", only=("td3", "alh")),
+        (mk.TRAIN_Q1_ACTIVE_UNITS, "units on, median"),
+        (mk.TRAIN_Q1_SILENT_STATES, "states, all off")),
+         legend="RightTop", only=("td3", "alh"), bounds=(0.0, 1.0)),
     Plot("Q - MC return (evaluation)", (
-        (mk.EVAL_HEAD_GAP, "over steps with a complete return"),
-        (mk.EVAL_OVERESTIMATION, "over the whole episode")), legend="RightTop",
+        (mk.EVAL_HEAD_GAP, "complete returns"),
+        (mk.EVAL_OVERESTIMATION, "whole episode")), legend="LeftTop",
          names=(("ppo", "Value - MC return (evaluation)"),)),
     Plot("mu and retrieval", ((mk.TRAIN_MU, "mu"),), extra=mk.IRA_PREFIX, legend="LeftTop",
          only=("retrieval",)),
     Plot("GAG against the policy gradient", (
-        (mk.IRA_GAG_GRAD_RATIO, "||dGAG/da|| / ||dQ1/da|| (median over states)"),
-        (mk.IRA_GAG_COSINE, "cosine of GAG's pull and Q ascent"),
-        (mk.IRA_OPT_GAIN, "Q'(s, a_opt) - Q'(s, pi(s))")), legend="RightTop",
+        (mk.IRA_GAG_GRAD_RATIO, "|dGAG|/|dQ1| med"),
+        (mk.IRA_OPT_GAIN, "Q'(a_opt)-Q'(pi)")), legend="RightTop",
          only=("retrieval",), names=(("nearest", "The pull to the nearest action against "
                                                  "the policy gradient"),)),
+    Plot("Cosine of GAG's pull and Q ascent (median)", ((mk.IRA_GAG_COSINE, "cosine"),),
+         legend=None, only=("retrieval",), bounds=(-1.0, 1.0),
+         names=(("nearest", "Cosine of the pull and Q ascent (median)"),)),
     Plot("ALH: hypothesis model", (), extra=mk.ALH_PREFIX, legend="LeftTop", only=("alh",)),
     # MBPO's metrics differ in scale by 1e5 (MSE ~0.1, buffer sizes ~1e5): a view per scale.
     Plot("MBPO: dynamics model error (elites)", ((mk.MBPO_HOLDOUT_MSE, "held-out MSE"),
@@ -154,23 +186,26 @@ TRAINING = (
          legend="RightTop", only=("mbpo",)),
     Plot("MBPO: model NLL and log-variance bounds", (
         (mk.MBPO_HOLDOUT_NLL, "held-out NLL"), (mk.MBPO_TRAIN_NLL, "training NLL"),
-        (mk.MBPO_MAX_LOG_VAR, "max log-variance (mean)"),
-        (mk.MBPO_MIN_LOG_VAR, "min log-variance (mean)")), legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: rollouts", ((mk.MBPO_ROLLOUT_LENGTH, "rollout length k"),
-                            (mk.MBPO_MODEL_REWARD_MEAN, "model reward (mean)")),
+        (mk.MBPO_MAX_LOG_VAR, "max log-var"),
+        (mk.MBPO_MIN_LOG_VAR, "min log-var")), legend="RightTop", only=("mbpo",)),
+    Plot("MBPO: rollouts", ((mk.MBPO_ROLLOUT_LENGTH, "rollout length"),
+                            (mk.MBPO_MODEL_REWARD_MEAN, "model reward")),
          legend="RightTop", only=("mbpo",)),
-    Plot("MBPO: epochs per model fit", ((mk.MBPO_MODEL_EPOCHS, "epochs"),), legend="RightTop",
+    Plot("MBPO: epochs per model fit", ((mk.MBPO_MODEL_EPOCHS, "epochs"),), legend=None,
          only=("mbpo",)),
-    Plot("MBPO: data", ((mk.MBPO_MODEL_BUFFER_SIZE, "model buffer (transitions)"),
-                        (mk.MBPO_TRANSITIONS, "real transitions fitted on")),
+    Plot("MBPO: data", ((mk.MBPO_MODEL_BUFFER_SIZE, "model buffer"),
+                        (mk.MBPO_TRANSITIONS, "real fitted on")),
          legend="LeftTop", only=("mbpo",)),
 )
+# At the cursor's default place, the end of the latest data (the time panel follows it),
+# an episode-scoped plot holds its episode in the left half of its window
+# (`_episode_window`): the legends go to the right.
 EVALUATION = (
-    Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend="LeftTop"),
+    Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend=None),
     Plot("Q vs MC return", ((f"{EPISODE}/q/q1", "Q1"), (f"{EPISODE}/q/q2", "Q2"),
                             (f"{EPISODE}/q/min", "min Q"),
                             (f"{EPISODE}/mc_return", "MC return")),
-         extra=f"{EPISODE}/q/", legend="LeftBottom"),
+         extra=f"{EPISODE}/q/", legend="RightTop"),
 )
 
 
@@ -290,9 +325,13 @@ def _plot_view(plot: Plot, tags: frozenset[str] = frozenset(),
         contents.append(f"/{plot.extra}**")
         contents += [f"- /{path}" for other in TRAINING + EVALUATION if other is not plot
                      for path, _ in other.series if path.startswith(plot.extra)]
+    legend = rrb.PlotLegend(visible=False) if plot.legend is None else \
+        rrb.PlotLegend(corner=plot.legend, visible=True)
+    y_range = plot.y_range
     return rrb.TimeSeriesView(name=plot.title(tags), contents=contents,
-                              axis_x=axis or _whole_timeline(),
-                              plot_legend=rrb.PlotLegend(corner=plot.legend))
+                              axis_x=axis or _whole_timeline(), plot_legend=legend,
+                              axis_y=None if y_range is None else
+                              rrb.ScalarAxis(range=y_range))
 
 
 def _probe_column(j: int, layout: Layout) -> rrb.Vertical:
@@ -350,9 +389,9 @@ def blueprint(layout: Layout, active_tab: int | None = None,
             [f"/{EPISODE}/{action_path(group)}"]
         actions.append(rrb.TimeSeriesView(
             name=label, contents=contents, axis_x=window,
-            plot_legend=rrb.PlotLegend(corner="LeftBottom",
+            plot_legend=rrb.PlotLegend(corner="RightTop",  # see EVALUATION
                                        visible=view.action_dims is not None and
-                                       b - a <= LEGEND_MAX)))
+                                       1 < b - a <= LEGEND_MAX)))
     camera = rrb.Spatial2DView(name="Camera (labelled with its evaluation's step)",
                                origin=f"/{EPISODE}/camera")
     evaluation = rrb.Horizontal(
@@ -478,7 +517,14 @@ class RerunSink(Sink):
 
     # ------------------------------------------------------------------ segments
     def _stream(self) -> rr.RecordingStream:
-        """The open segment; a new one starts with the one copy of the layout it holds."""
+        """The open segment; a new one starts with the one copy of the layout it holds.
+
+        Every segment carries the layout (~0.3 MB, ~110 chunks of ~2.7 KB: Arrow's schema
+        per chunk), so that one segment opened alone opens as the run does, and because
+        Rerun 0.41's viewer, given the run's segments together, opens with its own
+        heuristic layout when the last one has none (seen with `tools/screenshot_recording.py`
+        on a run whose "done" line alone was in a segment without it, issue 43); opened
+        together, the viewer keeps one layout per application id."""
         if self.rec is None:
             rec = rr.RecordingStream(self.app_id, recording_id=self.recording_id)
             with self._writing():
@@ -522,6 +568,7 @@ class RerunSink(Sink):
                 self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def close(self) -> None:
+        """Ends the writing (what is still buffered first)."""
         self._send_pending()
         if self.rec is not None:
             rec, self.rec = self.rec, None
@@ -665,7 +712,8 @@ class RerunSink(Sink):
         series("mc_return", record.mc_return)
         for e in range(record.q.shape[1]):
             series(f"q/q{e + 1}", record.q[:, e])
-        series("q/min", record.q.min(axis=1))
+        if record.q.shape[1] > 1:  # one critic (DDPG; PPO's V) has no min over critics
+            series("q/min", record.q.min(axis=1))
         for a, b in action_groups(record.action.shape[1]):
             group = record.action[:, a:b]
             series(action_path((a, b)), group[:, 0] if b - a == 1 else group)
