@@ -768,6 +768,36 @@ def test_truncate_drops_only_what_follows_the_position(tmp_path):
     assert rows["/train/x"] == 1
 
 
+def test_mcap_min_q_only_over_two_or_more_critics(tmp_path, monkeypatch):
+    """One critic (DDPG's Q, PPO's V) has no minimum over critics: its /q messages have no
+    min_q (a proto3 field with presence: absent, not 0); two critics have it. A file
+    written before, with min_q a plain field set always, still reads with it."""
+    from ira.sinks.mcap_sink import McapSink
+
+    context = type("Ctx", (), {"control_timestep": 0.01, "scene": None})()
+    one = fake_record(6)
+    one.q = one.q[:, :1].copy()
+    two = fake_record(6)
+    McapSink(str(tmp_path), 4096, "zstd", 80, context, {}).episode(Clock(10, 20, 5), one)
+    McapSink(str(tmp_path), 4096, "zstd", 80, context, {}).episode(Clock(20, 40, 9), two)
+    monkeypatch.setattr(mcap_sink, "_PRESENCE", set())  # the schema of the files before
+    monkeypatch.setattr(mcap_sink, "_CACHE", {})
+    McapSink(str(tmp_path), 4096, "zstd", 80, context, {}).episode(Clock(30, 60, 13), two)
+    monkeypatch.undo()
+    old_two, new_one, new_two = (tmp_path / "mcap" / mcap_sink.file_name(s, 0)
+                                 for s in (30, 10, 20))
+    q = {}
+    for name, path in (("new_one", new_one), ("new_two", new_two), ("old_two", old_two)):
+        q[name] = [m for _, _, m in mcap_sink.read_file(str(path)).messages["/q"]]
+    assert all("min_q" not in m for m in q["new_one"])
+    np.testing.assert_array_equal(np.float32([m["q"] for m in q["new_one"]]), one.q)
+    np.testing.assert_array_equal(np.float32([m["min_q"] for m in q["new_two"]]),
+                                  two.q.min(axis=1))
+    for name, rec in (("new_one", one), ("new_two", two), ("old_two", two)):
+        np.testing.assert_array_equal(
+            np.float32([mcap_sink.predicted_q(m) for m in q[name]]), rec.q.min(axis=1))
+
+
 def fake_record(T: int, obs_dim: int = 3, act_dim: int = 2) -> EpisodeRecord:
     rng = np.random.default_rng(0)
     return EpisodeRecord(

@@ -132,7 +132,7 @@ def cmd_show(args) -> None:
                 text += (f" opt={o} (d={nb['distances'][o]:.3f}, Q'={nb['target_q'][o]:.2f})"
                          f" sub={s} (Q'={nb['target_q'][s]:.2f})")
         print(f"{t:>4} {np.linalg.norm(obs):7.3f} {_vec(obs):<30} {_vec(action):<30} "
-              f"{r['reward']:7.3f} {q['min_q']:8.3f} {_vec(q['q'], 2):<18} {text}")
+              f"{r['reward']:7.3f} {mcap_sink.predicted_q(q):8.3f} {_vec(q['q'], 2):<18} {text}")
 
 
 def frames_of(ep: EpisodeFile) -> tuple[list[np.ndarray], float]:
@@ -188,16 +188,16 @@ def _gamma(ep: EpisodeFile, given: float | None, path: str) -> float:
 
 
 def cmd_values(args) -> None:
-    """Predicted Q (min over critics) vs the discounted MC return (recomputed from the
-    rewards at the run's discount, or --gamma), averaged over the steps whose MC return is
-    nearly complete (ira.evaluation.complete_steps), per episode."""
+    """Predicted Q (min over critics; one critic's Q or V) vs the discounted MC return
+    (recomputed from the rewards at the run's discount, or --gamma), averaged over the
+    steps whose MC return is nearly complete (ira.evaluation.complete_steps), per episode."""
     rows, lines = [], []  # printed after every file was read: an error prints no table
     for path in files_of(args.path):
         ep = read(path)
         ep.require(("/reward", "/q"))
         n = ep.complete_steps
         reward = [m for _, _, m in ep.messages["/reward"]][:n]
-        min_q = np.array([m["min_q"] for _, _, m in ep.messages["/q"]][:n])
+        min_q = np.array([mcap_sink.predicted_q(m) for _, _, m in ep.messages["/q"]][:n])
         discount = np.array([m["discount"] for m in reward])
         gamma = _gamma(ep, args.gamma, path)
         mc = discounted_returns(np.array([m["reward"] for m in reward]), discount, gamma)

@@ -6,7 +6,8 @@ For a T-step episode, T messages on each per-step topic:
   /obs         ira.Observation  {t, obs [O]}
   /action      ira.Action       {t, action [A]}
   /reward      ira.Reward       {t, reward, discount, mc_return}
-  /q           ira.QValues      {t, q [E], min_q}           (online critics at (s_t, a_t))
+  /q           ira.QValues      {t, q [E], and for E > 1: min_q}   (online critics at
+                                 (s_t, a_t); one critic, DDPG's or PPO's V: no minimum)
   /neighbours  ira.Neighbours   {t, actions [K] x {values [A]}, distances [K], and for
                                  K > 1: target_q [K], opt, sub}   (only when retrieving)
   /tf          foxglove.FrameTransforms   world -> every moving body     (with the 3D scene)
@@ -83,6 +84,9 @@ _IRA_FIELDS = {  # message -> [(field, type, repeated)]; types: u32, f64, i32, o
                    ("distances", "f64", True), ("target_q", "f64", True),
                    ("opt", "i32", False), ("sub", "i32", False)],
 }
+# Fields with presence (proto3 `optional`): absent, not 0, when not written. min_q: only
+# over two or more critics (files before issue 43's change have it always, as a plain field).
+_PRESENCE = {("QValues", "min_q")}
 IRA_TOPICS = {"/obs": "Observation", "/action": "Action", "/reward": "Reward",
               "/q": "QValues", "/neighbours": "Neighbours"}
 _CACHE: dict[str, Any] = {}
@@ -102,6 +106,10 @@ def ira_proto():
             for number, (field, kind, repeated) in enumerate(fields, start=1):
                 fd = m.field.add(name=field, number=number,
                                  label=F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL)
+                if (name, field) in _PRESENCE:  # a synthetic one-field oneof, as protoc
+                    fd.proto3_optional = True
+                    fd.oneof_index = len(m.oneof_decl)
+                    m.oneof_decl.add(name=f"_{field}")
                 if kind in types:
                     fd.type = types[kind]
                 else:
@@ -209,7 +217,10 @@ class McapSink(Sink):
                     t=t, reward=float(record.reward[t]), discount=float(record.discount[t]),
                     mc_return=float(record.mc_return[t])))
                 q = record.q[t]
-                put("/q", t, ns[t], M["QValues"](t=t, q=q.tolist(), min_q=float(q.min())))
+                msg = M["QValues"](t=t, q=q.tolist())
+                if len(q) > 1:  # one critic (DDPG; PPO's V) has no minimum over critics
+                    msg.min_q = float(q.min())
+                put("/q", t, ns[t], msg)
                 if record.neighbours is not None:
                     msg = M["Neighbours"](t=t, distances=record.distances[t].tolist())
                     for a in record.neighbours[t]:
@@ -344,6 +355,9 @@ def _ira_dict(msg) -> dict[str, Any]:
     """An ira.* protobuf message as the dict the JSON files held."""
     out = {}
     for field in msg.DESCRIPTOR.fields:
+        if field.has_presence and field.message_type is None and \
+                not msg.HasField(field.name):
+            continue  # min_q of one critic: not written
         value = getattr(msg, field.name)
         if field.message_type is not None:  # repeated ira.Vector
             value = [list(v.values) for v in value]
@@ -354,6 +368,12 @@ def _ira_dict(msg) -> dict[str, Any]:
         for key in ("target_q", "opt", "sub"):  # K = 1: no ranking was written
             del out[key]
     return out
+
+
+def predicted_q(message: dict[str, Any]) -> float:
+    """A /q message's predicted value: min_q over the critics, or the one critic's Q (DDPG)
+    or V (PPO), whose messages have no min_q (files before issue 43's change: min_q = q)."""
+    return message["min_q"] if "min_q" in message else min(message["q"])
 
 
 def _decoder(topic: str, encoding: str, schema) -> Any:
