@@ -364,6 +364,24 @@ def test_legends_leave_the_data_free(run):
     assert fixed == {t for t, p in declared.items() if p.bounds is not None and t in plots}
 
 
+@pytest.mark.parametrize("action_dims", [1, 2, 6, 12, 21])
+def test_q_plot_is_tall_enough_for_its_four_legend_rows(action_dims):
+    """Rerun lists legend names one per row and cuts off the rows a view is too short for
+    (the 4th of Q vs MC return's, issue 43): the Q plot takes at least a quarter of the
+    Evaluation tab's right column and at least 4/3 of the share (1.5) an action plot whose
+    legend has LEGEND_MAX rows gets, with any number of action plots."""
+    from ira.sinks.rerun_sink import EVALUATION, LEGEND_MAX, Layout, View, blueprint
+
+    q = next(p for p in EVALUATION if p.name == "Q vs MC return")
+    assert len(q.series) == 4 > LEGEND_MAX
+    tab = next(c for c in blueprint(Layout(), view=View(action_dims=action_dims)
+                                    ).root_container.contents if c.name == "Evaluation")
+    column = tab.contents[1]
+    shares = dict(zip([v.name for v in column.contents], column.row_shares))
+    assert shares["Q vs MC return"] / sum(shares.values()) >= 0.25 - 1e-9
+    assert shares["Q vs MC return"] >= 4 / 3 * 1.5 - 1e-9
+
+
 def default_views(path):
     """The plots of an .rrd's default blueprint: [(title, queries with $origin resolved)]
     for its time-series and bar-chart views."""
@@ -433,6 +451,13 @@ def test_every_view_of_the_default_layout_has_data_and_every_curve_a_view(algori
     if algorithm not in ("ira", "nntd3"):  # no neighbours, so no probe log
         assert logs == {"/log"} and "/probes/log" not in entities
     assert_series_only_where_defined(cfg, entities)
+    # PPO's one value head is V(s), not a Q: so named in the Evaluation tab's Q plot.
+    q_names = series_names(segs)["/eval/episode_0/q/q1"]
+    titles = {name for name, _ in views}
+    if algorithm == "ppo":
+        assert q_names == ["V"] and "V vs MC return" in titles
+    else:
+        assert q_names == ["Q1"] and "Q vs MC return" in titles
 
 
 def assert_series_only_where_defined(cfg, entities: set[str]) -> None:

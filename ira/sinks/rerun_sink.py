@@ -7,7 +7,8 @@ updates), all three on every row. Entities:
   `train/actor_q_loss` = actor_loss - gag_loss, so the actor's -Q term and GAG plot apart
   (the critic's TD and RDE terms arrive apart already, as td_loss and rde_loss);
 - a recorded evaluation episode under `eval/episode_<i>/`: reward, discount, mc_return,
-  q/q1..qE, q/min (E > 1: one critic, DDPG's or PPO's V, has no minimum over critics),
+  q/q1..qE (PPO's V on q/q1, named V), q/min (E > 1: one critic, DDPG's or PPO's V, has
+  no minimum over critics),
   action and obs (one series per dimension), neighbours/distance and neighbours/target_q
   (one series per neighbour), neighbours/opt and /sub (indices; K > 1), and
   `camera` (JPEG). Its rows sit on the `frame` timeline at the evaluation's frame plus the
@@ -83,7 +84,8 @@ class Plot:
     no legend, the title names the one series), the bounds of a quantity that cannot leave
     them (a share, a cosine: the y axis then spans them with a band above for the legend,
     `y_range`), the run tags (`Layout`) of the runs that log its metrics (empty: every run),
-    and titles for runs with a given tag (the first that matches; `name` otherwise).
+    titles for runs with a given tag (the first that matches; `name` otherwise) and legend
+    names for runs with a given tag, (tag, path, name) (PPO's V on q/q1).
 
     Rerun 0.41's blueprint places a legend only in one of the plot's four corners, inside
     the data area (`rrb.PlotLegend(corner, visible)`), so legends are kept off the data by
@@ -98,6 +100,12 @@ class Plot:
     only: tuple[str, ...] = ()
     names: tuple[tuple[str, str], ...] = ()
     bounds: tuple[float, float] | None = None
+    labels: tuple[tuple[str, str, str], ...] = ()
+
+    def label(self, path: str, label: str, tags: frozenset[str]) -> str:
+        """The legend name of series `path` (declared `label`) in a run with these tags."""
+        return next((name for tag, p, name in self.labels if p == path and tag in tags),
+                    label)
 
     def shown(self, tags: frozenset[str]) -> bool:
         return not self.only or bool(tags.intersection(self.only))
@@ -202,10 +210,12 @@ TRAINING = (
 # (`_episode_window`): the legends go to the right.
 EVALUATION = (
     Plot("Reward", ((f"{EPISODE}/reward", "reward"),), legend=None),
+    # PPO's one value head is the state value V(s_t), logged on q/q1 (EpisodeRecord.q).
     Plot("Q vs MC return", ((f"{EPISODE}/q/q1", "Q1"), (f"{EPISODE}/q/q2", "Q2"),
                             (f"{EPISODE}/q/min", "min Q"),
                             (f"{EPISODE}/mc_return", "MC return")),
-         extra=f"{EPISODE}/q/", legend="RightTop"),
+         extra=f"{EPISODE}/q/", legend="RightTop", names=(("ppo", "V vs MC return"),),
+         labels=(("ppo", f"{EPISODE}/q/q1", "V"),)),
 )
 
 
@@ -394,10 +404,15 @@ def blueprint(layout: Layout, active_tab: int | None = None,
                                        1 < b - a <= LEGEND_MAX)))
     camera = rrb.Spatial2DView(name="Camera (labelled with its evaluation's step)",
                                origin=f"/{EPISODE}/camera")
+    # Rerun lists a legend's names one per row, and cuts off the rows a view is too short
+    # for: a view of 1.5 shares holds LEGEND_MAX (3) rows at 1600x1000, so the Q plot, with
+    # its 4 (Q1, Q2, min Q, MC return), gets a quarter of the column, whatever the actions'.
+    action_shares = [2 if len(actions) == 1 else 1.5] * len(actions)
+    q_share = max(2.0, (3 + 2 + sum(action_shares)) / 3)
     evaluation = rrb.Horizontal(
         scene,
-        rrb.Vertical(camera, *[_plot_view(p, axis=window) for p in EVALUATION], *actions,
-                     row_shares=[3, 2, 2] + [2 if len(actions) == 1 else 1.5] * len(actions)),
+        rrb.Vertical(camera, *[_plot_view(p, layout.tags, axis=window) for p in EVALUATION],
+                     *actions, row_shares=[3, 2, q_share] + action_shares),
         column_shares=[3, 2], name="Evaluation")
     tabs = []
     if not layout.episode:
@@ -419,15 +434,17 @@ def blueprint(layout: Layout, active_tab: int | None = None,
                          rrb.SelectionPanel(state="collapsed"), collapse_panels=False)
 
 
-def series_styles(values_by_path: dict[str, int]) -> dict[str, tuple[list, list[str]]]:
+def series_styles(values_by_path: dict[str, int], tags: frozenset[str] = frozenset()
+                  ) -> dict[str, tuple[list, list[str]]]:
     """entity path -> (colours, names) of its series, for the paths in `values_by_path`
-    (path -> number of series in it): the declared plots' colours by position, further
-    series of a plot's glob after them, anything else by its own dimension."""
+    (path -> number of series in it): the declared plots' colours by position (names as
+    the run's tags give them, `Plot.label`), further series of a plot's glob after them,
+    anything else by its own dimension."""
     out = {}
     for plot in TRAINING + EVALUATION:
         for i, (path, label) in enumerate(plot.series):
             if path in values_by_path:
-                out[path] = ([PALETTE[i % len(PALETTE)]], [label])
+                out[path] = ([PALETTE[i % len(PALETTE)]], [plot.label(path, label, tags)])
         if plot.extra:
             elsewhere = {p for other in TRAINING + EVALUATION for p, _ in other.series}
             extra = sorted(p for p in values_by_path
@@ -550,7 +567,7 @@ class RerunSink(Sink):
         if not new:
             return
         rec = self._stream()
-        styles = series_styles(new)
+        styles = series_styles(new, self.layout.tags)
         for path in new:
             action = _action_styles(path)
             if action is not None:
