@@ -1,6 +1,7 @@
-"""Every task config's 3D scene as the Rerun sink writes it, read back: no floor-sized
-bounding box, every shape with a size, the body inside each of Rerun's eyes
-(`ira/sinks/framing.py`); and the series that are undefined for a run are not logged."""
+"""Every task config's 3D scene (and some tasks reached by --config.env.domain/task) as the
+Rerun sink writes it, read back: no floor-sized bounding box, every shape with a size, the
+body inside each of Rerun's eyes (`ira/sinks/framing.py`); and the series that are
+undefined for a run are not logged."""
 
 import glob
 import importlib
@@ -93,8 +94,23 @@ def read_static(path: str) -> dict[str, dict]:
     return out
 
 
-@pytest.mark.parametrize("config_path", CONFIGS)
-def test_every_task_frames_its_body(config_path, tmp_path):
+# dm_control tasks that no config names, reached as users do with --config.env.domain/task
+# on another task's config: bodies on a table (manipulator), under water (fish, swimmer),
+# fixed to the world (finger, acrobot) and a point on a plane.
+OVERRIDES = [("finger", "spin"), ("fish", "swim"), ("swimmer", "swimmer6"),
+             ("manipulator", "bring_ball"), ("acrobot", "swingup")]
+CHEETAH = os.path.join("configs", "cheetah.py")
+CASES = ([pytest.param(path, None, id=path) for path in CONFIGS]
+         + [pytest.param(CHEETAH, task, id=f"{CHEETAH}:{task[0]}-{task[1]}")
+            for task in OVERRIDES]
+         # a known limit: point_mass's 1 cm ball is framed with its arena, so the automatic
+         # eye shows it at 3 % of the view (MIN_SHARE 5 %); strict, so a fix is noticed
+         + [pytest.param(CHEETAH, ("point_mass", "easy"), id=f"{CHEETAH}:point_mass-easy",
+                         marks=pytest.mark.xfail(strict=True, reason="point_mass: a speck"))])
+
+
+@pytest.mark.parametrize("config_path, override", CASES)
+def test_every_task_frames_its_body(config_path, override, tmp_path):
     """The sink's scene of a random episode of each task: the shapes it logs are the
     drawn primitives (no floor), each with a size in every dimension; world/focus spans the
     body's reach; every moving body has a logged pose at every step (the recorded one); and
@@ -103,6 +119,9 @@ def test_every_task_frames_its_body(config_path, tmp_path):
     from tests.test_sinks import blueprint_rows, read_focus_half
 
     config = config_of(config_path)
+    if override is not None:
+        config.env.domain, config.env.task = override
+        config_path = f"{config_path} with env {override[0]}-{override[1]}"
     env = envs.make(config.env, 0)
     try:
         scene = Scene.from_model(env.physics.model)

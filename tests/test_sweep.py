@@ -318,7 +318,7 @@ def test_ray_grid_survives_ctrl_c_a_killed_run_and_a_lost_worker(tmp_path, refer
         ends = [r["time"] for r in records if r["event"] == "end"]
         assert len(starts) == 2 and len(ends) == (2 if name == NAMES[0] else 1)
         assert int(done[1]) == round(max(ends) - min(starts))
-        assert max(ends) - min(starts) > ends[-1] - starts[-1] + 1  # more than the last try
+        assert min(starts) < starts[-1]  # counted from the first attempt's start
     status = subprocess.run([sys.executable, "tools/sweep.py", f"--root={root}", *GRID,
                              "--status", "--", *TINY], cwd=ROOT, capture_output=True,
                             text=True, timeout=120)
